@@ -1,0 +1,16 @@
+"""The simulated Franka: MJCF model, composer tasks and ``make_env``.
+
+Rendering needs a headless GL backend chosen before dm_control loads MuJoCo's GL: importing
+this package does that (EGL, else OSMesa; a ``MUJOCO_GL`` you set wins).
+"""
+
+from rpt_torchrl._rendering import select_rendering_backend
+
+select_rendering_backend()
+
+from rpt_torchrl.envs.make import make_env  # noqa: E402
+from rpt_torchrl.envs.robot import FRANKA_XML, HOME_QPOS, FrankaArm  # noqa: E402
+from rpt_torchrl.envs.tasks import EPISODE_STEPS, TASKS  # noqa: E402
+from rpt_torchrl.envs.wrapper import ComposerWrapper  # noqa: E402
+
+__all__ = ["make_env", "ComposerWrapper", "FrankaArm", "FRANKA_XML", "HOME_QPOS", "TASKS", "EPISODE_STEPS"]

@@ -1,0 +1,117 @@
+"""``make_env``: one of the four RPT tasks as a TorchRL environment."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from rpt_torchrl.keys import CAMERAS, PRIVILEGED, STATE_KEY, SUCCESS_KEY, image_key
+
+_PRIVILEGED_OBSERVABLES = ("object_pos", "object_quat", "object_size", "tcp_pos", "target", "goal_pos")
+
+
+def _validate(task: str, cameras: Sequence[str], image_size: int, from_pixels: bool, max_steps) -> tuple[str, ...]:
+    from rpt_torchrl.envs.tasks import TASKS
+
+    if task not in TASKS:
+        raise ValueError(f"task={task!r} is unknown; allowed: {sorted(TASKS)}.")
+    if isinstance(cameras, str):
+        cameras = tuple(c for c in cameras.split(",") if c)
+    cameras = tuple(cameras)
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown:
+        raise ValueError(f"cameras={list(cameras)} contains unknown {unknown}; allowed: {list(CAMERAS)}.")
+    if len(set(cameras)) != len(cameras):
+        raise ValueError(f"cameras={list(cameras)} names a camera twice.")
+    if from_pixels and not cameras:
+        raise ValueError("cameras is empty but from_pixels=True: name at least one camera or pass from_pixels=False.")
+    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size <= 0:
+        raise ValueError(f"image_size must be a positive int (pixels per side); got {image_size!r}.")
+    if max_steps is not None and (not isinstance(max_steps, int) or max_steps <= 0):
+        raise ValueError(f"max_steps must be a positive int or None (the task's default); got {max_steps!r}.")
+    return cameras
+
+
+def make_env(
+    task: str,
+    *,
+    cameras: Sequence[str] = CAMERAS,
+    image_size: int = 128,
+    seed: int | None = None,
+    from_pixels: bool = True,
+    device: torch.device | str = "cpu",
+    max_steps: int | None = None,
+    **task_kwargs,
+):
+    """Builds an RPT task (``pick``, ``bin_pick``, ``stack``, ``destack``) as a TorchRL env.
+
+    Observations follow ``rpt_torchrl.keys``: ``("observation", "image", cam)`` uint8
+    ``[H, W, 3]`` per camera, ``("observation", "state")`` float32 ``[8]`` (7 joint positions,
+    gripper opening), ``success`` bool ``[1]``, and ``("privileged", name)`` for the scripted
+    expert and metrics only (``object_pos [N, 3]``, ``object_quat [N, 4]`` wxyz,
+    ``object_size [N, 3]`` half-extents, ``tcp_pos [3]``, ``target [1]`` index of the object
+    to pick, ``goal_pos [3]`` where it should go). ``action`` is float32 ``[8]``: absolute
+    joint targets and gripper opening at 10 Hz, bounded by the Franka's limits. The episode
+    ends with ``truncated`` after ``max_steps`` steps (100; stack 200); ``reward`` is a
+    staged dense reward in ``[0, 1]`` that equals 1 on success.
+
+    Args:
+        task: the task name.
+
+    Keyword Args:
+        cameras: cameras to render, a subset of ``("hand", "left", "right")``.
+        image_size: side of the square images in pixels.
+        seed: seed of the environment's random state (object layout, colours, arm start).
+        from_pixels: ``False`` renders nothing (fast expert runs, RL from state).
+        device: device of the output tensors.
+        max_steps: episode limit in control steps; ``None`` takes the task's default.
+        **task_kwargs: passed to the composer task (e.g. ``num_cubes`` for pick,
+            ``arm_start_noise``).
+
+    Returns:
+        A :class:`~rpt_torchrl.envs.ComposerWrapper`.
+
+    Raises:
+        ValueError: on an unknown task or camera, or a non-positive image size or limit.
+
+    Examples:
+        >>> from rpt_torchrl.envs import make_env
+        >>> env = make_env("stack", cameras=("left",), image_size=64, seed=0)
+        >>> td = env.reset()
+        >>> td["observation", "image", "left"].shape
+        torch.Size([64, 64, 3])
+        >>> td["privileged", "object_pos"].shape
+        torch.Size([2, 3])
+    """
+    cameras = _validate(task, cameras, image_size, from_pixels, max_steps)
+    if from_pixels:
+        from rpt_torchrl._rendering import select_rendering_backend
+
+        select_rendering_backend()
+    from dm_control import composer
+
+    from rpt_torchrl.envs.tasks import EPISODE_STEPS, TASKS
+    from rpt_torchrl.envs.wrapper import ComposerWrapper
+
+    rendered = cameras if from_pixels else ()
+    composer_task = TASKS[task](cameras=rendered, image_size=image_size, **task_kwargs)
+    steps = EPISODE_STEPS[task] if max_steps is None else max_steps
+    environment = composer.Environment(
+        composer_task,
+        # Half a step of slack: the float clock after N steps may read just under N * 0.1 s.
+        time_limit=(steps - 0.5) * composer_task.control_timestep,
+        random_state=seed,
+        strip_singleton_obs_buffer_dim=True,
+        raise_exception_on_physics_error=True,
+    )
+    key_map = {"state": STATE_KEY, "success": SUCCESS_KEY}
+    key_map.update({name: (PRIVILEGED, name) for name in _PRIVILEGED_OBSERVABLES})
+    key_map.update({f"image_{cam}": image_key(cam) for cam in rendered})
+    env = ComposerWrapper(environment, key_map=key_map, device=device)
+    env.task_name = task
+    env.cameras = rendered
+    env.max_steps = steps
+    if seed is not None:
+        env.set_seed(seed)
+    return env
