@@ -95,7 +95,7 @@ class TestControl:
         td = env.reset()
         action = torch.tensor([*(HOME_QPOS + 1.0), 0.0], dtype=torch.float32)
         env.step(td.set("action", action))
-        applied = env._env.task._applied_target
+        applied = env.base_env._env.task._applied_target
         np.testing.assert_allclose(applied[:7] - HOME_QPOS, JOINT_VELOCITY_LIMITS * 0.1, rtol=1e-6)
 
     @pytest.mark.parametrize("task,steps", [("pick", 100), ("stack", 200)])
@@ -129,11 +129,11 @@ class TestBadInput:
     def test_nan_action_raises_and_env_keeps_working(self):
         env = make_env("pick", from_pixels=False, seed=0)
         td = env.reset()
-        before = env._env.physics.get_state().copy()
+        before = env.base_env._env.physics.get_state().copy()
         bad = torch.full((8,), float("nan"))
         with pytest.raises(ValueError, match="action must be finite"):
             env.step(td.clone().set("action", bad))
-        np.testing.assert_array_equal(env._env.physics.get_state(), before)
+        np.testing.assert_array_equal(env.base_env._env.physics.get_state(), before)
         good = td["observation", "state"].clone()
         out = env.step(td.set("action", good))
         assert torch.isfinite(out["next", "observation", "state"]).all()
@@ -141,7 +141,7 @@ class TestBadInput:
 
 def _grasp(env, index, position, *, width_margin=5e-4):
     """Puts object ``index`` at ``position`` between the closed fingers of a top-down grasp."""
-    task, physics = env._env.task, env._env.physics
+    task, physics = env.base_env._env.task, env.base_env._env.physics
     kin = FrankaKinematics()
     q, err = kin.inverse(np.asarray(position), top_down_rotation(0.0), kin.home)
     assert err < 1e-4
@@ -152,7 +152,7 @@ def _grasp(env, index, position, *, width_margin=5e-4):
 
 
 def _place(env, index, position):
-    task, physics = env._env.task, env._env.physics
+    task, physics = env.base_env._env.task, env.base_env._env.physics
     joint = physics.bind(task.free_joints[index])
     joint.qpos[:3] = position
     joint.qpos[3:] = (1.0, 0.0, 0.0, 0.0)
@@ -160,7 +160,7 @@ def _place(env, index, position):
 
 
 def _check(env) -> bool:
-    task, physics = env._env.task, env._env.physics
+    task, physics = env.base_env._env.task, env.base_env._env.physics
     physics.forward()
     task.scene_state(physics, refresh=True)
     return task.is_success(physics)
@@ -170,8 +170,8 @@ class TestSuccess:
     def test_pick(self):
         env = make_env("pick", from_pixels=False, seed=0)
         env.reset()
-        task = env._env.task
-        i = task.target_index(env._env.physics)
+        task = env.base_env._env.task
+        i = task.target_index(env.base_env._env.physics)
         x, y, z0 = task._initial_object_pos[i]
         _grasp(env, i, (x, y, z0 + 0.06))
         assert _check(env)
@@ -183,7 +183,7 @@ class TestSuccess:
     def test_bin_pick(self):
         env = make_env("bin_pick", from_pixels=False, seed=0)
         env.reset()
-        rim = env._env.task.rim_height
+        rim = env.base_env._env.task.rim_height
         _grasp(env, 0, (0.5, 0.0, rim + 0.06))
         assert _check(env)
         _grasp(env, 0, (0.5, 0.0, rim + 0.02))

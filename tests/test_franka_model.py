@@ -13,8 +13,8 @@ def pick_env():
 
 
 def test_pinocchio_matches_mujoco_tcp_in_the_scene(pick_env):
-    task = pick_env._env.task
-    physics = pick_env._env.physics
+    task = pick_env.base_env._env.task
+    physics = pick_env.base_env._env.physics
     kin = FrankaKinematics()
     rng = np.random.default_rng(0)
     for _ in range(50):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+from torchrl.envs import InitTracker, TransformedEnv
 
 from rpt_torchrl.keys import CAMERAS, PRIVILEGED, STATE_KEY, SUCCESS_KEY, image_key
 
@@ -70,7 +71,9 @@ def make_env(
             ``arm_start_noise``).
 
     Returns:
-        A :class:`~rpt_torchrl.envs.ComposerWrapper`.
+        A :class:`~torchrl.envs.TransformedEnv`: the :class:`~rpt_torchrl.envs.ComposerWrapper`
+        with an :class:`~torchrl.envs.InitTracker` (``is_init`` marks episode starts).
+        ``env.base_env`` is the wrapper; ``env.base_env._env`` the composer environment.
 
     Raises:
         ValueError: on an unknown task or camera, or a non-positive image size or limit.
@@ -108,7 +111,9 @@ def make_env(
     key_map = {"state": STATE_KEY, "success": SUCCESS_KEY}
     key_map.update({name: (PRIVILEGED, name) for name in _PRIVILEGED_OBSERVABLES})
     key_map.update({f"image_{cam}": image_key(cam) for cam in rendered})
-    env = ComposerWrapper(environment, key_map=key_map, device=device)
+    base = ComposerWrapper(environment, key_map=key_map, device=device)
+    # is_init marks episode starts for policies that keep state (the expert, chunk actors).
+    env = TransformedEnv(base, InitTracker())
     env.task_name = task
     env.cameras = rendered
     env.max_steps = steps

@@ -1,5 +1,15 @@
 """Scripted experts for the RPT tasks (Pinocchio kinematics on the package's Franka)."""
 
 from rpt_torchrl.expert.kinematics import FrankaKinematics, top_down_rotation
+from rpt_torchrl.expert.planner import DEFAULT_NOISE, ExpertNoise, PickPlacePlanner, grasp_yaw
+from rpt_torchrl.expert.policy import ScriptedExpert
 
-__all__ = ["FrankaKinematics", "top_down_rotation"]
+__all__ = [
+    "FrankaKinematics",
+    "top_down_rotation",
+    "ExpertNoise",
+    "DEFAULT_NOISE",
+    "PickPlacePlanner",
+    "grasp_yaw",
+    "ScriptedExpert",
+]

@@ -1,0 +1,98 @@
+"""The scripted expert as a TorchRL policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from rpt_torchrl.expert.kinematics import FrankaKinematics
+from rpt_torchrl.expert.planner import ExpertNoise, PickPlacePlanner
+from rpt_torchrl.keys import ACTION_KEY, PRIVILEGED, STATE_KEY
+
+_PRIVILEGED_INPUTS = ("object_pos", "object_quat", "object_size", "target", "goal_pos")
+
+
+class ScriptedExpert(TensorDictModuleBase):
+    """Pick-and-place expert for the RPT tasks, from privileged object poses.
+
+    Pinocchio IK on the package's Franka model, top-down grasps planned from the privileged
+    poses, min-jerk waypoints, absolute joint-position actions at 10 Hz. Works on unbatched
+    and batched tensordicts (``SerialEnv``/``ParallelEnv``/collectors): one planner per batch
+    element, restarted wherever ``is_init`` is set (add :class:`~torchrl.envs.InitTracker`
+    to the env; :func:`~rpt_torchrl.envs.make_env` already does).
+
+    Args:
+        task: ``pick``, ``bin_pick``, ``stack`` or ``destack``.
+
+    Keyword Args:
+        noise: demonstration diversity (pose noise, timing jitter); none by default.
+        seed: seed of the noise draws.
+        state_key, action_key, privileged_key, init_key: TensorDict keys.
+
+    Examples:
+        >>> from rpt_torchrl.envs import make_env
+        >>> from rpt_torchrl.expert import ScriptedExpert
+        >>> env = make_env("pick", from_pixels=False, seed=0)
+        >>> td = env.rollout(60, ScriptedExpert("pick"))
+        >>> bool(td["next", "success"].any())
+        True
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        noise: ExpertNoise | None = None,
+        seed: int | None = None,
+        state_key=STATE_KEY,
+        action_key=ACTION_KEY,
+        privileged_key=PRIVILEGED,
+        init_key="is_init",
+    ) -> None:
+        super().__init__()
+        self.task = task
+        self.noise = noise if noise is not None else ExpertNoise()
+        self.random = np.random.RandomState(seed)
+        self.kinematics = FrankaKinematics()
+        self.state_key = state_key
+        self.action_key = action_key
+        self.privileged_key = privileged_key
+        self.init_key = init_key
+        self.in_keys = [state_key, init_key] + [(privileged_key, k) for k in _PRIVILEGED_INPUTS]
+        self.out_keys = [action_key]
+        self._planners: list[PickPlacePlanner] = []
+        PickPlacePlanner(task, kinematics=self.kinematics)  # validates the task name now
+
+    def _planner(self, index: int) -> PickPlacePlanner:
+        while len(self._planners) <= index:
+            self._planners.append(
+                PickPlacePlanner(self.task, noise=self.noise, random_state=self.random, kinematics=self.kinematics)
+            )
+        return self._planners[index]
+
+    def reset(self) -> None:
+        """Forgets all episodes in progress."""
+        self._planners.clear()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.init_key not in tensordict.keys(True):
+            raise KeyError(
+                f"ScriptedExpert needs {self.init_key!r} to know where episodes start: append "
+                "torchrl.envs.InitTracker() to the environment (make_env does this)."
+            )
+        flat = tensordict.reshape(-1)
+        state = flat.get(self.state_key).detach().cpu().numpy()
+        is_init = flat.get(self.init_key).reshape(-1).cpu().numpy()
+        privileged = flat.get(self.privileged_key).select(*_PRIVILEGED_INPUTS).cpu()
+        actions = np.empty((flat.shape[0], 8), dtype=np.float32)
+        for b in range(flat.shape[0]):
+            planner = self._planner(b)
+            if is_init[b]:
+                planner.reset(state[b])
+            obs = {k: privileged[b][k].numpy() for k in _PRIVILEGED_INPUTS}
+            actions[b] = planner.act(obs, state[b])
+        action = torch.from_numpy(actions).reshape(*tensordict.shape, 8)
+        tensordict.set(self.action_key, action.to(tensordict.device or "cpu"))
+        return tensordict
