@@ -32,6 +32,32 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    import shlex
+
+    from rpt_torchrl.data import CollectConfig, collect
+    from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise
+
+    config = CollectConfig(
+        task=args.task,
+        episodes=args.episodes,
+        workers=args.workers,
+        image_size=args.image_size,
+        cameras=args.cameras,
+        seed=args.seed,
+        keep_failures=args.keep_failures,
+        from_pixels=bool(args.cameras),
+        noise=ExpertNoise() if args.no_noise else DEFAULT_NOISE,
+    )
+    command = "rpt-torchrl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.record_command else None
+    meta = collect(config, args.out, command=command, progress=not args.quiet)
+    print(
+        f"{args.out}: {meta['num_episodes']} episodes, {meta['num_steps']} steps of {meta['task']} "
+        f"(expert success {meta['success_rate']:.0%} over {meta['num_attempts']} attempts)"
+    )
+    return 0
+
+
 def _cmd_pipeline(args: argparse.Namespace) -> int:
     # The full RPT pipeline lands stage by stage (collect -> encode -> pre-train -> fine-tune
     # -> evaluate); until then it runs what exists: a scripted episode per task, rendered.
@@ -61,6 +87,20 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--noise", action="store_true", help="use the expert's default diversity noise")
     render.set_defaults(func=_cmd_render)
 
+    col = sub.add_parser("collect", help="collect scripted-expert trajectories into a dataset directory")
+    col.add_argument("--task", required=True, choices=["pick", "bin_pick", "stack", "destack"])
+    col.add_argument("--episodes", type=int, required=True, help="episodes to store")
+    col.add_argument("--out", required=True, help="dataset directory (rerun to resume or append)")
+    col.add_argument("--workers", type=int, default=1, help="environment processes")
+    col.add_argument("--image-size", type=int, default=128)
+    col.add_argument("--seed", type=int, default=0)
+    col.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
+    col.add_argument("--cameras", type=_cameras, default=("hand", "left", "right"),
+                     help="comma-separated; an empty string records state only")
+    col.add_argument("--no-noise", action="store_true", help="expert without diversity noise")
+    col.add_argument("--quiet", action="store_true", help="no progress bar")
+    col.set_defaults(func=_cmd_collect, record_command=True)
+
     pipeline = sub.add_parser("pipeline", help="the whole pipeline at a small default size")
     pipeline.add_argument("--out", default="runs/pipeline")
     pipeline.add_argument("--seed", type=int, default=0)
@@ -73,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as err:
+    except (ValueError, KeyError) as err:
         print(f"rpt-torchrl {args.command}: error: {err}", file=sys.stderr)
         return 2
 

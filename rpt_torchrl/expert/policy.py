@@ -30,6 +30,9 @@ class ScriptedExpert(TensorDictModuleBase):
         noise: demonstration diversity (pose noise, timing jitter); none by default.
         seed: seed of the noise draws.
         state_key, action_key, privileged_key, init_key: TensorDict keys.
+        episode_key: where an episode id may be found (collection writes one); when present,
+            each episode's noise is drawn from ``RandomState([seed, episode])``, so a
+            demonstration is a function of the seed and its episode id alone.
 
     Examples:
         >>> from rpt_torchrl.envs import make_env
@@ -50,6 +53,7 @@ class ScriptedExpert(TensorDictModuleBase):
         action_key=ACTION_KEY,
         privileged_key=PRIVILEGED,
         init_key="is_init",
+        episode_key="episode",
     ) -> None:
         super().__init__()
         self.task = task
@@ -60,6 +64,8 @@ class ScriptedExpert(TensorDictModuleBase):
         self.action_key = action_key
         self.privileged_key = privileged_key
         self.init_key = init_key
+        self.episode_key = episode_key
+        self.seed = seed
         self.in_keys = [state_key, init_key] + [(privileged_key, k) for k in _PRIVILEGED_INPUTS]
         self.out_keys = [action_key]
         self._planners: list[PickPlacePlanner] = []
@@ -86,10 +92,14 @@ class ScriptedExpert(TensorDictModuleBase):
         state = flat.get(self.state_key).detach().cpu().numpy()
         is_init = flat.get(self.init_key).reshape(-1).cpu().numpy()
         privileged = flat.get(self.privileged_key).select(*_PRIVILEGED_INPUTS).cpu()
+        episode = flat.get(self.episode_key, None)
+        episode = episode.reshape(-1).cpu().numpy() if episode is not None else None
         actions = np.empty((flat.shape[0], 8), dtype=np.float32)
         for b in range(flat.shape[0]):
             planner = self._planner(b)
             if is_init[b]:
+                if episode is not None:
+                    planner.random = np.random.RandomState([self.seed or 0, int(episode[b])])
                 planner.reset(state[b])
             obs = {k: privileged[b][k].numpy() for k in _PRIVILEGED_INPUTS}
             actions[b] = planner.act(obs, state[b])

@@ -74,6 +74,8 @@ class FrankaTask(composer.Task, abc.ABC):
         cameras: which cameras to render (subset of ``hand``, ``left``, ``right``).
         image_size: square image side in pixels.
         arm_start_noise: half-width (rad) of the uniform noise added to the home pose.
+        end_after_success: end the episode (``terminated``) once success has held for this
+            many consecutive control steps; ``None`` runs every episode to its time limit.
     """
 
     def __init__(
@@ -83,7 +85,12 @@ class FrankaTask(composer.Task, abc.ABC):
         cameras: tuple[str, ...] = CAMERAS,
         image_size: int = 128,
         arm_start_noise: float = 0.1,
+        end_after_success: int | None = None,
     ) -> None:
+        if end_after_success is not None and end_after_success < 1:
+            raise ValueError(f"end_after_success must be >= 1 or None; got {end_after_success}.")
+        self._end_after_success = end_after_success
+        self._success_streak = 0
         self._arena = TableArena(render_size=image_size)
         self._robot = FrankaArm()
         self._arena.attach(self._robot)
@@ -197,6 +204,7 @@ class FrankaTask(composer.Task, abc.ABC):
             physics.bind(obj.geom).rgba = (*rgb, 1.0)
         self._place_objects(physics, random_state)
         self._state_cache = None
+        self._success_streak = 0
         self._initial_object_pos = self.scene_state(physics).object_pos.copy()
 
     @abc.abstractmethod
@@ -259,6 +267,17 @@ class FrankaTask(composer.Task, abc.ABC):
     @abc.abstractmethod
     def is_success(self, physics) -> bool:
         """The task's success predicate (FRANKA_ENV.md's criteria)."""
+
+    # ------------------------------------------------------------------ episode end
+    def after_step(self, physics, random_state):
+        self._success_streak = self._success_streak + 1 if self.is_success(physics) else 0
+
+    def should_terminate_episode(self, physics) -> bool:
+        return self._end_after_success is not None and self._success_streak >= self._end_after_success
+
+    def get_discount(self, physics) -> float:
+        # Discount 0 makes the wrapper report ``terminated`` rather than ``truncated``.
+        return 0.0 if self.should_terminate_episode(physics) else 1.0
 
     # ------------------------------------------------------------------ reward
     def get_reward(self, physics) -> float:

@@ -1,0 +1,342 @@
+"""Collecting scripted demonstrations into a dataset directory, resumably.
+
+Episode ``i`` is seeded with ``seed + i`` (:class:`EpisodeSeeder`) and the expert's noise
+with ``(seed, i)``, so an episode is a function of its id alone. Finished episodes are
+written in shards (a temporary folder, then a rename) while collecting; a killed run loses
+only the episodes in flight, and rerunning the same command runs only the ids it lacks.
+At the end the shards are consolidated into one memmap and ``meta.json`` is written last.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import os
+import pathlib
+import shutil
+import time
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from rpt_torchrl.data.episodes import EpisodeSeeder
+from rpt_torchrl.data.format import (
+    FORMAT_VERSION,
+    META_FILE,
+    DatasetError,
+    read_meta,
+    statistics,
+    write_json_atomic,
+)
+from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, ScriptedExpert
+from rpt_torchrl.keys import ACTION_KEY, CAMERAS, CONTROL_HZ, EPISODE_KEY, STATE_KEY
+
+logger = logging.getLogger(__name__)
+
+_DROPPED_KEYS = (("next", "observation", "image"), ("next", "privileged"), ("next", EPISODE_KEY), "collector")
+"""Not stored: next-step images and poses repeat the following row; collector bookkeeping."""
+
+
+@dataclasses.dataclass
+class CollectConfig:
+    """What ``rpt-torchrl collect`` collects.
+
+    Attributes:
+        task: ``pick``, ``bin_pick``, ``stack`` or ``destack``.
+        episodes: episodes to store (successful ones, unless ``keep_failures``).
+        workers: environment processes (1: in this process).
+        image_size: camera image side in pixels.
+        cameras: cameras to record; empty with ``from_pixels=False``.
+        seed: base seed; episode ``i`` uses ``seed + i``.
+        keep_failures: store failed episodes too (``("next", "success")`` tells them apart).
+        from_pixels: record images (``False``: state-only datasets, much faster).
+        noise: the expert's diversity noise.
+        end_after_success: steps an episode continues once solved (then ``terminated``).
+        shard_episodes: finished episodes per on-disk shard while collecting.
+    """
+
+    task: str
+    episodes: int
+    workers: int = 1
+    image_size: int = 128
+    cameras: tuple[str, ...] = CAMERAS
+    seed: int = 0
+    keep_failures: bool = False
+    from_pixels: bool = True
+    noise: ExpertNoise = dataclasses.field(default_factory=lambda: DEFAULT_NOISE)
+    end_after_success: int = 5
+    shard_episodes: int = 8
+
+    def __post_init__(self) -> None:
+        from rpt_torchrl.envs.make import _validate
+
+        if isinstance(self.cameras, str):
+            self.cameras = tuple(c for c in self.cameras.split(",") if c)
+        self.cameras = tuple(self.cameras) if self.from_pixels else ()
+        _validate(self.task, self.cameras, self.image_size, self.from_pixels, None)
+        for name in ("episodes", "workers", "end_after_success", "shard_episodes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int; got {value!r}.")
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that make two collections the same dataset (``episodes`` may grow)."""
+        return {
+            "task": self.task,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size if self.from_pixels else None,
+            "seed": self.seed,
+            "keep_failures": self.keep_failures,
+            "from_pixels": self.from_pixels,
+            "noise": dataclasses.asdict(self.noise),
+            "end_after_success": self.end_after_success,
+        }
+
+
+def _collection_env(config: CollectConfig, episode_ids: range):
+    """One worker's env: the task, ending shortly after success, ids from ``episode_ids``."""
+    from rpt_torchrl.envs import make_env
+
+    env = make_env(
+        config.task,
+        cameras=config.cameras or CAMERAS,
+        image_size=config.image_size,
+        from_pixels=config.from_pixels,
+        end_after_success=config.end_after_success,
+    )
+    env.append_transform(EpisodeSeeder(episode_ids, seed=config.seed))
+    return env
+
+
+class _Progress:
+    def __init__(self, total: int, done: int, enabled: bool) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, initial=done, unit="ep", disable=not enabled, desc="collect")
+        self.start = time.perf_counter()
+        self.steps = 0
+        self.attempts = 0
+        self.successes = 0
+
+    def update(self, stored: int, steps: int, success: bool) -> None:
+        self.steps += steps
+        self.attempts += 1
+        self.successes += int(success)
+        self.bar.update(stored)
+        rate = self.steps / max(time.perf_counter() - self.start, 1e-9)
+        self.bar.set_postfix(success=f"{self.successes}/{self.attempts}", steps_per_s=f"{rate:.0f}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _read_partial(partial: pathlib.Path) -> tuple[list[dict], list[pathlib.Path]]:
+    """Attempt records and data folders of the shards a previous run finished."""
+    attempts, shards = [], []
+    if not partial.exists():
+        return attempts, shards
+    for shard in sorted(partial.glob("shard-*")):
+        if shard.name.endswith(".tmp"):
+            shutil.rmtree(shard)  # a shard being written when the run was killed
+            continue
+        attempts.extend(json.loads((shard / "attempts.json").read_text()))
+        if (shard / "data" / "meta.json").exists():
+            shards.append(shard / "data")
+    return attempts, shards
+
+
+def _write_shard(partial: pathlib.Path, index: int, episodes: list[TensorDictBase], attempts: list[dict]) -> None:
+    final = partial / f"shard-{index:06d}"
+    tmp = partial / f"shard-{index:06d}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    if episodes:
+        torch.cat(episodes, 0).memmap(tmp / "data")
+    (tmp / "attempts.json").write_text(json.dumps(attempts))
+    os.replace(tmp, final)
+
+
+def _check_same(config: CollectConfig, recorded: dict, where: pathlib.Path) -> None:
+    mine = config.identity()
+    for key, value in mine.items():
+        if json.loads(json.dumps(recorded.get(key))) != json.loads(json.dumps(value)):
+            raise DatasetError(
+                f"{where} was collected with {key}={recorded.get(key)!r}, this command asks for "
+                f"{key}={value!r}: use another --out directory, or the original {key}."
+            )
+
+
+def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | None = None, progress: bool = True) -> dict:
+    """Collects ``config.episodes`` expert episodes into ``out`` (or tops it up), returns meta.
+
+    Rerunning with the same config resumes an interrupted collection or, with more
+    ``episodes``, appends to a finished one; a different config raises ``DatasetError``.
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / "partial"
+    old_meta = read_meta(out) if (out / META_FILE).exists() else None
+    if old_meta is not None:
+        _check_same(config, old_meta["collection"], out)
+    if partial.exists() and (partial / "config.json").exists():
+        _check_same(config, json.loads((partial / "config.json").read_text()), partial)
+    partial.mkdir(exist_ok=True)
+    write_json_atomic(partial / "config.json", config.identity())
+
+    prior_attempts = list(old_meta["attempts"]) if old_meta else []
+    shard_attempts, shard_dirs = _read_partial(partial)
+    attempts = prior_attempts + shard_attempts
+    stored = sum(a["stored"] for a in attempts)
+    next_id = max((a["episode"] for a in attempts), default=-1) + 1
+    shard_index = len(list(partial.glob("shard-*")))
+
+    if stored < config.episodes:
+        policy = ScriptedExpert(config.task, noise=config.noise, seed=config.seed)
+        w = config.workers
+        env_fns = [
+            functools.partial(_collection_env, config, range(next_id + i, 2**62, w)) for i in range(w)
+        ]
+        frames = 64 * w
+        if w == 1:
+            collector = Collector(env_fns[0], policy, frames_per_batch=frames, total_frames=-1)
+        else:
+            collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames, total_frames=-1)
+        bar = _Progress(config.episodes, stored, progress)
+        pending: dict[int, list[TensorDictBase]] = {}
+        buffer: list[TensorDictBase] = []
+        buffer_attempts: list[dict] = []
+        try:
+            for batch in collector:
+                for rows in _episode_runs(batch):
+                    episode = int(rows[EPISODE_KEY][0])
+                    if episode < 0:
+                        continue  # surplus ids
+                    pending.setdefault(episode, []).append(rows.exclude(*_DROPPED_KEYS))
+                    if not bool(rows["next", "done"][-1]):
+                        continue
+                    steps = torch.cat(pending.pop(episode), 0)
+                    success = bool(steps["next", "success"].any())
+                    keep = (success or config.keep_failures) and stored < config.episodes
+                    record = {"episode": episode, "success": success, "length": steps.shape[0], "stored": keep}
+                    buffer_attempts.append(record)
+                    if keep:
+                        buffer.append(steps)
+                        stored += 1
+                    bar.update(int(keep), steps.shape[0], success)
+                    if len(buffer) >= config.shard_episodes or stored >= config.episodes:
+                        _write_shard(partial, shard_index, buffer, buffer_attempts)
+                        shard_index += 1
+                        buffer, buffer_attempts = [], []
+                if stored >= config.episodes:
+                    break
+            if buffer_attempts:
+                _write_shard(partial, shard_index, buffer, buffer_attempts)
+        finally:
+            collector.shutdown()
+            bar.close()
+        shard_attempts, shard_dirs = _read_partial(partial)
+        attempts = prior_attempts + shard_attempts
+    elif not shard_dirs and old_meta is not None:
+        logger.info("%s already holds %d episodes; nothing to collect.", out, stored)
+        shutil.rmtree(partial)
+        return old_meta
+
+    meta = _consolidate(out, config, old_meta, shard_dirs, attempts, command)
+    shutil.rmtree(partial)
+    return meta
+
+
+def _episode_runs(batch: TensorDictBase):
+    """Consecutive rows of one episode in a collector batch (any batch shape)."""
+    flat = batch.reshape(-1) if batch.ndim > 1 else batch
+    if batch.ndim > 1:
+        # [workers, time]: keep each worker's rows in time order.
+        for worker in batch.unbind(0):
+            yield from _episode_runs(worker)
+        return
+    ids = flat[EPISODE_KEY]
+    _, counts = torch.unique_consecutive(ids, return_counts=True)
+    start = 0
+    for count in counts.tolist():
+        yield flat[start : start + count]
+        start += count
+
+
+def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
+    """One memmap of all stored episodes in id order, then ``meta.json``, then cleanup."""
+    sources = []
+    if old_meta is not None:
+        sources.append(TensorDict.load_memmap(out / old_meta["data_dir"]))
+    sources += [TensorDict.load_memmap(d) for d in shard_dirs]
+    if not sources:
+        raise DatasetError(
+            f"no episode of {config.task} succeeded in {len(attempts)} attempts; nothing to store "
+            "(use --keep-failures to keep failed episodes)."
+        )
+    pieces = []  # (episode id, source index, row slice), in id order
+    for s, src in enumerate(sources):
+        ids = src[EPISODE_KEY]
+        values, counts = torch.unique_consecutive(ids, return_counts=True)
+        start = 0
+        for value, count in zip(values.tolist(), counts.tolist()):
+            pieces.append((value, s, slice(start, start + count)))
+            start += count
+    pieces.sort()
+    total = sum(p[2].stop - p[2].start for p in pieces)
+    version = (old_meta["data_version"] + 1) if old_meta else 0
+    data_dir = out / f"data-{version}"
+    template = sources[0][0].to_tensordict()
+    tmp = data_dir.with_name(data_dir.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    data = template.expand(total).memmap_like(tmp)
+    row = 0
+    lengths = []
+    for _, s, rows in pieces:
+        n = rows.stop - rows.start
+        data[row : row + n] = sources[s][rows]
+        row += n
+        lengths.append(n)
+    data.memmap_(tmp)
+    os.replace(tmp, data_dir)
+    data = TensorDict.load_memmap(data_dir)
+
+    stored = sorted((a for a in attempts if a["stored"]), key=lambda a: a["episode"])
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "task": config.task,
+        "robot": "franka_panda (rpt_torchrl/envs/assets/franka.xml)",
+        "cameras": list(config.cameras),
+        "image_size": config.image_size if config.from_pixels else None,
+        "control_hz": CONTROL_HZ,
+        "num_episodes": len(stored),
+        "num_steps": total,
+        "min_episode_length": min(lengths),
+        "max_episode_length": max(lengths),
+        "success_rate": sum(a["success"] for a in attempts) / len(attempts),
+        "num_attempts": len(attempts),
+        "episodes": [
+            {"episode": a["episode"], "success": a["success"], "length": a["length"], "seed": config.seed + a["episode"]}
+            for a in stored
+        ],
+        "attempts": attempts,
+        "seeds": {"base": config.seed, "episode_seed": "base + episode", "expert_noise_seed": "(base, episode)"},
+        "collection": config.identity(),
+        "command": command,
+        "statistics": {
+            "state": statistics(data.get(STATE_KEY)),
+            "action": statistics(data.get(ACTION_KEY)),
+        },
+        "data_dir": data_dir.name,
+        "data_version": version,
+    }
+    write_json_atomic(out / META_FILE, meta)
+    if old_meta is not None and old_meta["data_dir"] != data_dir.name:
+        shutil.rmtree(out / old_meta["data_dir"], ignore_errors=True)
+    return meta
