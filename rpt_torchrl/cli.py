@@ -60,13 +60,19 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
     # The full RPT pipeline lands stage by stage (collect -> encode -> pre-train -> fine-tune
-    # -> evaluate); until then it runs what exists: a scripted episode per task, rendered.
+    # -> evaluate). Today it runs the stages that exist: a small dataset per task, and a
+    # contact sheet of one rendered expert episode per task.
     import pathlib
+
+    from rpt_torchrl.data import CollectConfig, collect
 
     out = pathlib.Path(args.out)
     for task in ("pick", "bin_pick", "stack", "destack"):
+        config = CollectConfig(task, args.episodes, image_size=args.image_size, seed=args.seed)
+        meta = collect(config, out / "data" / task, command=f"rpt-torchrl pipeline --out {out}", progress=not args.quiet)
+        print(f"{task}: {meta['num_episodes']} episodes, {meta['num_steps']} steps -> {out / 'data' / task}")
         ns = argparse.Namespace(
-            task=task, out=out / f"{task}.png", seed=args.seed, image_size=args.image_size,
+            task=task, out=out / "frames" / f"{task}.png", seed=args.seed, image_size=args.image_size,
             cameras=("hand", "left", "right"), columns=8, noise=True,
         )
         _cmd_render(ns)
@@ -104,7 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline = sub.add_parser("pipeline", help="the whole pipeline at a small default size")
     pipeline.add_argument("--out", default="runs/pipeline")
     pipeline.add_argument("--seed", type=int, default=0)
-    pipeline.add_argument("--image-size", type=int, default=96)
+    pipeline.add_argument("--image-size", type=int, default=64)
+    pipeline.add_argument("--episodes", type=int, default=4, help="episodes collected per task")
+    pipeline.add_argument("--quiet", action="store_true", help="no progress bars")
     pipeline.set_defaults(func=_cmd_pipeline)
     return parser
 

@@ -1,6 +1,6 @@
 """Trajectory datasets: resumable expert collection, the on-disk format, replay buffers."""
 
-from rpt_torchrl.data.collect import CollectConfig, collect
+from rpt_torchrl.data.collect import CollectConfig, collect, collection_env
 from rpt_torchrl.data.dataset import TrajectoryDataset, load_dataset
 from rpt_torchrl.data.episodes import EpisodeSeeder
 from rpt_torchrl.data.format import FORMAT_VERSION, DatasetError, read_meta
@@ -8,6 +8,7 @@ from rpt_torchrl.data.format import FORMAT_VERSION, DatasetError, read_meta
 __all__ = [
     "CollectConfig",
     "collect",
+    "collection_env",
     "TrajectoryDataset",
     "load_dataset",
     "EpisodeSeeder",

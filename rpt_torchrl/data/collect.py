@@ -96,8 +96,15 @@ class CollectConfig:
         }
 
 
-def _collection_env(config: CollectConfig, episode_ids: range):
-    """One worker's env: the task, ending shortly after success, ids from ``episode_ids``."""
+def collection_env(config: CollectConfig, episode_ids: range):
+    """One worker's env: the task, ending shortly after success, running ``episode_ids``.
+
+    ``functools.partial(collection_env, config, range(start + w, 2**62, num_workers))`` for
+    worker ``w`` is what :func:`collect` hands to TorchRL's collectors; pass the same
+    factories to ``torchrl.collectors.distributed.DistributedSyncDataCollector`` (with
+    ``ScriptedExpert``) to spread workers over machines: ids stay disjoint, so the episodes
+    gathered anywhere can be stored together.
+    """
     from rpt_torchrl.envs import make_env
 
     env = make_env(
@@ -200,7 +207,7 @@ def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | Non
         policy = ScriptedExpert(config.task, noise=config.noise, seed=config.seed)
         w = config.workers
         env_fns = [
-            functools.partial(_collection_env, config, range(next_id + i, 2**62, w)) for i in range(w)
+            functools.partial(collection_env, config, range(next_id + i, 2**62, w)) for i in range(w)
         ]
         frames = 64 * w
         if w == 1:
