@@ -78,6 +78,8 @@ class TestRoundTrip:
         unique, values, _ = _episodes_are_contiguous(data)
         assert unique and len(values) == 8
         assert rb.metadata["num_episodes"] == 8
+        mean = torch.tensor(rb.metadata["statistics"]["action"]["mean"], dtype=torch.double)
+        torch.testing.assert_close(mean, data["action"].double().mean(0))
 
 
 class TestWindows:

@@ -261,12 +261,12 @@ def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | Non
 
 def _episode_runs(batch: TensorDictBase):
     """Consecutive rows of one episode in a collector batch (any batch shape)."""
-    flat = batch.reshape(-1) if batch.ndim > 1 else batch
     if batch.ndim > 1:
         # [workers, time]: keep each worker's rows in time order.
         for worker in batch.unbind(0):
             yield from _episode_runs(worker)
         return
+    flat = batch
     ids = flat[EPISODE_KEY]
     _, counts = torch.unique_consecutive(ids, return_counts=True)
     start = 0
@@ -311,6 +311,8 @@ def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
         row += n
         lengths.append(n)
     data.memmap_(tmp)
+    if data_dir.exists():  # left by a run killed between this rename and meta.json
+        shutil.rmtree(data_dir)
     os.replace(tmp, data_dir)
     data = TensorDict.load_memmap(data_dir)
 

@@ -11,8 +11,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
-from rpt_torchrl.data.format import DatasetError, read_meta
-from rpt_torchrl.keys import EPISODE_KEY
+from rpt_torchrl.data.format import DatasetError, read_meta, statistics
+from rpt_torchrl.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY
 
 
 class TrajectoryDataset(TensorDictReplayBuffer):
@@ -45,16 +45,15 @@ class TrajectoryDataset(TensorDictReplayBuffer):
             num_slices: windows per batch; ``None`` derives it from the batch size.
 
         Examples:
-            >>> rb = TensorDictReplayBuffer(...)  # doctest: +SKIP
-            >>> rb = load_dataset(path); rb.set_sampler(rb.window_sampler(16, 16, num_slices=8))  # doctest: +SKIP
-            >>> rb.sample(8 * 31).shape  # doctest: +SKIP
+            >>> rb = load_dataset("data/pick", batch_size=8 * 31)  # doctest: +SKIP
+            >>> rb.set_sampler(rb.window_sampler(16, 16))  # doctest: +SKIP
+            >>> rb.sample().shape  # doctest: +SKIP
             torch.Size([8, 31])
         """
         if context < 1 or chunk < 1:
             raise ValueError(f"context and chunk must be >= 1; got context={context}, chunk={chunk}.")
         length = context + chunk - 1
-        shortest = self.metadata.get("min_episode_length")
-        if shortest is not None and length > self.metadata.get("max_episode_length", length):
+        if length > self.metadata.get("max_episode_length", length):
             raise ValueError(
                 f"windows of context + chunk - 1 = {length} steps are longer than every episode "
                 f"(longest {self.metadata['max_episode_length']}): use a shorter context or chunk."
@@ -117,6 +116,10 @@ def load_dataset(paths: str | os.PathLike | Sequence[str | os.PathLike], **kwarg
         shifted.append(part)
     data = torch.cat(shifted, 0)
     metadata = {
+        "statistics": {
+            "state": statistics(data.get(STATE_KEY)),
+            "action": statistics(data.get(ACTION_KEY)),
+        },
         "sources": metas,
         "task": [m["task"] for m in metas],
         "num_episodes": sum(m["num_episodes"] for m in metas),

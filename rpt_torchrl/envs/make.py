@@ -88,10 +88,7 @@ def make_env(
         torch.Size([2, 3])
     """
     cameras = _validate(task, cameras, image_size, from_pixels, max_steps)
-    if from_pixels:
-        from rpt_torchrl._rendering import select_rendering_backend
-
-        select_rendering_backend()
+    # The GL backend was chosen when rpt_torchrl.envs was imported, before dm_control.
     from dm_control import composer
 
     from rpt_torchrl.envs.tasks import EPISODE_STEPS, TASKS

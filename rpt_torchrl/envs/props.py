@@ -40,7 +40,7 @@ class Prop(composer.Entity):
             size=size,
             mass=mass,
             rgba=rgba,
-            friction=(1.0, 0.005, 0.0005),
+            friction=(1.0, 0.005, 0.002),
             condim=condim,
             **extra,
         )

@@ -19,10 +19,10 @@ def bin_objects() -> list[Prop]:
     return [
         Prop("cube", shape="box", size=(0.025, 0.025, 0.025), mass=0.1),
         Prop("brick", shape="box", size=(0.03, 0.02, 0.02), mass=0.08),
-        Prop("can", shape="cylinder", size=(0.02, 0.03), mass=0.08),
-        # Rolling friction (condim 6) so the ball comes to rest instead of rolling forever.
+        # Round shapes get rolling friction (condim 6), or they never come to rest.
+        Prop("can", shape="cylinder", size=(0.02, 0.03), mass=0.08, condim=6),
         Prop("ball", shape="sphere", size=(0.025,), mass=0.06, condim=6),
-        Prop("pill", shape="capsule", size=(0.018, 0.025), mass=0.05),
+        Prop("pill", shape="capsule", size=(0.018, 0.025), mass=0.05, condim=6),
         Prop("sponge", shape="box", size=(0.03, 0.025, 0.02), mass=0.03, soft=True),
     ]
 
