@@ -31,8 +31,7 @@ class EpisodeSeeder(Transform):
         >>> from torchrl.envs import TransformedEnv
         >>> from rpt_torchrl.envs import make_env
         >>> env = make_env("pick", from_pixels=False)
-        >>> env.append_transform(EpisodeSeeder([7, 9], seed=100))
-        TransformedEnv(...)
+        >>> env = env.append_transform(EpisodeSeeder([7, 9], seed=100))
         >>> int(env.reset()["episode"]), int(env.reset()["episode"])
         (7, 9)
     """
