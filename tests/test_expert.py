@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 
 from rpt_torchrl.envs import make_env
 from rpt_torchrl.expert import ExpertNoise, ScriptedExpert, grasp_yaw
@@ -53,4 +52,3 @@ def test_grasp_yaw_closes_across_the_narrow_side():
     q = np.array([np.cos(np.deg2rad(40)), 0, 0, np.sin(np.deg2rad(40))])
     yaw, _ = grasp_yaw(q, np.array([0.025] * 3))
     assert abs(yaw) <= np.pi / 4 + 1e-9
-    assert torch.isfinite(torch.tensor(yaw))

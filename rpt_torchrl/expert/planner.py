@@ -20,7 +20,8 @@ HOVER_HEIGHT = 0.10
 CRUISE_SPEED = 0.25
 """TCP speed (m/s) used to size the long moves."""
 BIN_FLOOR = 0.01
-CUBE_HALF = 0.025
+LIFT_HEIGHT = {"pick": 0.10, "stack": 0.12}
+"""How far the grasped object is raised; other tasks lift 0.15 m (over the bin, over the base)."""
 
 
 @dataclasses.dataclass
@@ -130,8 +131,8 @@ class PickPlacePlanner:
         self._started = False
 
     # -- episode bookkeeping -------------------------------------------------
-    def reset(self, state: np.ndarray) -> None:
-        """Starts a new episode from the arm's current joint state."""
+    def reset(self, privileged: dict, state: np.ndarray) -> None:
+        """Starts a new episode from the arm's joint state and the first privileged poses."""
         phases = ["hover", "descend", "close", "lift"]
         if self.task in ("stack", "destack"):
             phases += ["carry", "lower", "release", "retreat"]
@@ -139,11 +140,10 @@ class PickPlacePlanner:
         self._phase = -1
         self._q = np.asarray(state[:7], float).copy()
         pos, rot = self.kin.tcp_pose(self._q)
-        self._yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
-        self._current = Waypoint(pos, self._yaw, float(state[7]), 1)
-        self._grasp: Waypoint | None = None
+        yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        self._current = Waypoint(pos, yaw, float(state[7]), 1)
         self._started = True
-        self._next_phase(None)
+        self._next_phase(privileged)
 
     @property
     def phase(self) -> str:
@@ -156,7 +156,7 @@ class PickPlacePlanner:
     def _travel(self, start: np.ndarray, end: np.ndarray, minimum: int) -> int:
         return self._duration(max(minimum, 10 * np.linalg.norm(end - start) / CRUISE_SPEED))
 
-    def _next_phase(self, privileged: dict | None) -> None:
+    def _next_phase(self, privileged: dict) -> None:
         self._phase = min(self._phase + 1, len(self._phases) - 1)
         self._start = self._current
         self._t = 0
@@ -174,11 +174,9 @@ class PickPlacePlanner:
         yaw += self.random.normal(0.0, self.noise.yaw) if self.noise.yaw else 0.0
         return Waypoint(grasp, yaw, 0.0, 1)
 
-    def _plan(self, phase: str, privileged: dict | None) -> Waypoint:
+    def _plan(self, phase: str, privileged: dict) -> Waypoint:
         cur = self._current
         if phase == "hover":
-            if privileged is None:
-                return Waypoint(cur.position, cur.yaw, GRIPPER_OPEN, 1)  # filled at first act()
             self._grasp = self._grasp_pose(privileged)
             above = self._grasp.position + np.array([0.0, 0.0, HOVER_HEIGHT])
             return Waypoint(above, self._grasp.yaw, GRIPPER_OPEN, self._travel(cur.position, above, 10))
@@ -187,9 +185,7 @@ class PickPlacePlanner:
         if phase == "close":
             return Waypoint(cur.position, cur.yaw, 0.0, self._duration(5))
         if phase == "lift":
-            rise = 0.10 if self.task == "pick" else 0.15
-            if self.task == "stack":
-                rise = 0.12
+            rise = LIFT_HEIGHT.get(self.task, 0.15)
             return Waypoint(cur.position + np.array([0.0, 0.0, rise]), cur.yaw, 0.0, self._duration(8))
         if phase == "carry":
             goal = np.asarray(privileged["goal_pos"], float).copy()
@@ -210,9 +206,7 @@ class PickPlacePlanner:
     def act(self, privileged: dict, state: np.ndarray) -> np.ndarray:
         """The next action ``[q (7), gripper opening]`` for the current observation."""
         if not self._started:
-            self.reset(state)
-        if self.phase == "hover" and self._t == 0 and self._grasp is None:
-            self._goal = self._plan("hover", privileged)
+            self.reset(privileged, state)
         if self._t >= self._goal.steps and self.phase != "hold":
             self._current = self._goal
             self._next_phase(privileged)

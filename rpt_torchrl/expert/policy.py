@@ -97,11 +97,11 @@ class ScriptedExpert(TensorDictModuleBase):
         actions = np.empty((flat.shape[0], 8), dtype=np.float32)
         for b in range(flat.shape[0]):
             planner = self._planner(b)
+            obs = {k: privileged[b][k].numpy() for k in _PRIVILEGED_INPUTS}
             if is_init[b]:
                 if episode is not None:
                     planner.random = np.random.RandomState([self.seed or 0, int(episode[b])])
-                planner.reset(state[b])
-            obs = {k: privileged[b][k].numpy() for k in _PRIVILEGED_INPUTS}
+                planner.reset(obs, state[b])
             actions[b] = planner.act(obs, state[b])
         action = torch.from_numpy(actions).reshape(*tensordict.shape, 8)
         tensordict.set(self.action_key, action.to(tensordict.device or "cpu"))
