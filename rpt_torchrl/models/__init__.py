@@ -1,0 +1,21 @@
+"""The sensorimotor Transformer of RPT: config, tokenizer, masks, trunk and model."""
+
+from rpt_torchrl.models.config import MASKING_STRATEGIES, RPTConfig, parse_overrides
+from rpt_torchrl.models.masking import MASK_SAMPLERS, causal_mask, modality_mask, timestep_mask, token_mask
+from rpt_torchrl.models.normalization import Standardizer
+from rpt_torchrl.models.sensorimotor import (
+    MASK_KEY,
+    PREDICTION_KEY,
+    TARGET_KEY,
+    MaskedSensorimotorModel,
+    SensorimotorTransformer,
+)
+from rpt_torchrl.models.tokenizer import SensorimotorTokenizer
+from rpt_torchrl.models.transformer import Block, Trunk
+
+__all__ = [
+    "MASKING_STRATEGIES", "MASK_SAMPLERS", "MASK_KEY", "PREDICTION_KEY", "TARGET_KEY",
+    "RPTConfig", "parse_overrides", "Standardizer", "SensorimotorTokenizer", "Block", "Trunk",
+    "SensorimotorTransformer", "MaskedSensorimotorModel",
+    "token_mask", "timestep_mask", "modality_mask", "causal_mask",
+]

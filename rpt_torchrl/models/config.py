@@ -1,0 +1,164 @@
+"""``RPTConfig``: every hyper-parameter of the sensorimotor Transformer, validated."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+from rpt_torchrl.keys import ACTION_DIM, CAMERAS, STATE_DIM
+
+MASKING_STRATEGIES = ("token", "timestep", "modality", "causal")
+
+
+@dataclasses.dataclass
+class RPTConfig:
+    """The masked sensorimotor Transformer of RPT; the defaults are the paper's.
+
+    Tokens per timestep are ``[*cameras, state, action]`` (``M = len(cameras) + 2``), so a
+    context of ``T`` steps is a sequence of ``T * M`` tokens.
+
+    Attributes:
+        latent_dim: size of one camera latent (the vision encoder's ``embed_dim``). ``None``
+            until known; :func:`~rpt_torchrl.train.pretrain` sets it from the encoded dataset.
+        hidden_dim: token width (paper: 192).
+        num_blocks: Transformer blocks (paper: 4).
+        num_heads: attention heads (paper: 4).
+        mlp_ratio: MLP hidden width / ``hidden_dim`` (paper: 2).
+        context_length: timesteps ``T`` per window (paper: 16); also the number of
+            positional embeddings.
+        state_dim: proprioception size (7 joints + gripper).
+        action_dim: action size (7 joint targets + gripper command).
+        cameras: camera names, in token order.
+        masking: ``"token"`` (each token independently), ``"timestep"`` (whole steps),
+            ``"modality"`` (whole modalities) or ``"causal"`` (a suffix of the sequence).
+        mask_ratio_range: the per-sample mask ratio is drawn uniformly from this range.
+        modality_weights: loss weight per modality, in token order (``None``: uniform).
+            Normalized to sum to one.
+        chunk_size: actions predicted by the fine-tuned actor (paper: 16).
+        standardize_latents: standardize camera latents with the dataset's per-dimension
+            mean/std before the linear encoders (state and action are always standardized).
+            The paper does not say; standardizing keeps the three losses on one scale.
+        dropout: dropout in attention and MLP (the paper does not say; 0).
+        init_std: std of the truncated-normal initialisation of weights, positional
+            embeddings and mask tokens (as in ViT/MAE).
+    """
+
+    latent_dim: int | None = None
+    hidden_dim: int = 192
+    num_blocks: int = 4
+    num_heads: int = 4
+    mlp_ratio: float = 2.0
+    context_length: int = 16
+    state_dim: int = STATE_DIM
+    action_dim: int = ACTION_DIM
+    cameras: tuple[str, ...] = CAMERAS
+    masking: str = "token"
+    mask_ratio_range: tuple[float, float] = (0.7, 0.9)
+    modality_weights: tuple[float, ...] | None = None
+    chunk_size: int = 16
+    standardize_latents: bool = True
+    dropout: float = 0.0
+    init_std: float = 0.02
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        self.mask_ratio_range = tuple(float(r) for r in self.mask_ratio_range)
+        if self.modality_weights is not None:
+            self.modality_weights = tuple(float(w) for w in self.modality_weights)
+        if self.latent_dim is not None and self.latent_dim < 1:
+            raise ValueError(f"latent_dim must be >= 1 (the encoder's embed_dim); got {self.latent_dim}.")
+        for name in ("hidden_dim", "num_blocks", "num_heads", "context_length", "state_dim", "action_dim", "chunk_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}.")
+        if self.hidden_dim % self.num_heads:
+            raise ValueError(
+                f"hidden_dim={self.hidden_dim} is not divisible by num_heads={self.num_heads}: "
+                "choose num_heads dividing hidden_dim."
+            )
+        if self.mlp_ratio <= 0:
+            raise ValueError(f"mlp_ratio must be > 0; got {self.mlp_ratio}.")
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras must be distinct names, at least one; got {self.cameras}.")
+        if self.masking not in MASKING_STRATEGIES:
+            raise ValueError(f"masking={self.masking!r} is unknown; choose one of {MASKING_STRATEGIES}.")
+        if len(self.mask_ratio_range) != 2 or not 0.0 < self.mask_ratio_range[0] <= self.mask_ratio_range[1] < 1.0:
+            raise ValueError(
+                f"mask_ratio_range={self.mask_ratio_range} must be (low, high) with 0 < low <= high < 1."
+            )
+        if self.modality_weights is not None:
+            if len(self.modality_weights) != self.num_modalities:
+                raise ValueError(
+                    f"modality_weights has {len(self.modality_weights)} entries but there are "
+                    f"{self.num_modalities} modalities {self.modalities}: give one weight each."
+                )
+            if any(w < 0 for w in self.modality_weights) or sum(self.modality_weights) <= 0:
+                raise ValueError(f"modality_weights must be >= 0 with a positive sum; got {self.modality_weights}.")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1); got {self.dropout}.")
+
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        """Modality names in token order: the cameras, then ``"state"`` and ``"action"``."""
+        return (*self.cameras, "state", "action")
+
+    @property
+    def num_modalities(self) -> int:
+        return len(self.cameras) + 2
+
+    @property
+    def weights(self) -> tuple[float, ...]:
+        """Per-modality loss weights, normalized to sum to one."""
+        raw = self.modality_weights or (1.0,) * self.num_modalities
+        total = sum(raw)
+        return tuple(w / total for w in raw)
+
+    def replace(self, **changes: Any) -> RPTConfig:
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready fields (for checkpoints and reports)."""
+        out = dataclasses.asdict(self)
+        out["cameras"] = list(self.cameras)
+        out["mask_ratio_range"] = list(self.mask_ratio_range)
+        if self.modality_weights is not None:
+            out["modality_weights"] = list(self.modality_weights)
+        return out
+
+    @classmethod
+    def from_dict(cls, fields: dict[str, Any]) -> RPTConfig:
+        """The inverse of :meth:`to_dict`; unknown fields are an error that names them."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise ValueError(f"unknown RPTConfig fields {unknown}; known fields are {sorted(known)}.")
+        return cls(**fields)
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """Turns ``["hidden_dim=64", "cameras=hand,left"]`` into typed ``RPTConfig`` changes."""
+    fields = {f.name: f for f in dataclasses.fields(RPTConfig)}
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in fields:
+            raise ValueError(f"--config {pair!r}: expected NAME=VALUE with NAME one of {sorted(fields)}.")
+        default = getattr(RPTConfig(), name)
+        text = text.strip()
+        if name in ("cameras",):
+            out[name] = tuple(t for t in text.split(",") if t)
+        elif name in ("mask_ratio_range", "modality_weights"):
+            out[name] = None if text.lower() == "none" else tuple(float(t) for t in text.split(","))
+        elif isinstance(default, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--config {pair!r}: {name} takes true or false.")
+            out[name] = text.lower() in ("true", "1")
+        elif isinstance(default, float):
+            out[name] = float(text)
+        elif isinstance(default, int) or name == "latent_dim":
+            out[name] = int(text)
+        else:
+            out[name] = text
+    return out
