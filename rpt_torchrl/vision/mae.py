@@ -1,0 +1,413 @@
+"""In-domain MAE pre-training of a :class:`ViTEncoder` on the camera frames of our datasets.
+
+He et al.'s masked autoencoder, at the scale of this project: 75% of the patches of each
+frame are hidden, the encoder sees the rest, a light decoder (``decoder_embed``,
+``decoder_blocks``, ``decoder_norm``, ``decoder_pred``, ``mask_token``: MAE's names, which
+:func:`~rpt_torchrl.vision.checkpoint.clean_state_dict` drops on loading) predicts the
+per-patch normalized pixels of the hidden patches, and the loss is their mean squared error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import pathlib
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from rpt_torchrl.keys import image_key
+from rpt_torchrl.vision.checkpoint import IMAGENET_MEAN, IMAGENET_STD, save_encoder
+from rpt_torchrl.vision.vit import Block, ViTEncoder, init_weights, sincos_pos_embed
+
+logger = logging.getLogger(__name__)
+
+
+class MAE(nn.Module):
+    """Masked autoencoder around a :class:`ViTEncoder` (which stays usable on its own).
+
+    Args:
+        encoder: the ViT to pre-train.
+
+    Keyword Args:
+        decoder_dim: decoder token width.
+        decoder_depth: decoder blocks.
+        decoder_heads: decoder attention heads.
+        mask_ratio: fraction of patches hidden from the encoder.
+        norm_pix_loss: targets are pixels normalized per patch (MAE's best setting).
+
+    Examples:
+        >>> enc = ViTEncoder(embed_dim=64, depth=1, num_heads=4, image_size=32, patch_size=8)
+        >>> mae = MAE(enc, decoder_dim=32, decoder_depth=1, decoder_heads=4)
+        >>> loss, pred, mask = mae(torch.randn(2, 3, 32, 32))
+        >>> pred.shape, mask.shape, int(mask[0].sum())  # 16 patches, 12 hidden
+        (torch.Size([2, 16, 192]), torch.Size([2, 16]), 12)
+    """
+
+    def __init__(
+        self,
+        encoder: ViTEncoder,
+        *,
+        decoder_dim: int = 128,
+        decoder_depth: int = 2,
+        decoder_heads: int = 4,
+        mask_ratio: float = 0.75,
+        norm_pix_loss: bool = True,
+    ) -> None:
+        super().__init__()
+        if not 0.0 < mask_ratio < 1.0:
+            raise ValueError(f"mask_ratio must be in (0, 1); got {mask_ratio}.")
+        self.encoder = encoder
+        self.mask_ratio = mask_ratio
+        self.norm_pix_loss = norm_pix_loss
+        arch = encoder.arch
+        self.decoder_embed = nn.Linear(arch.embed_dim, decoder_dim)
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, decoder_dim))
+        self.decoder_pos_embed = nn.Parameter(
+            sincos_pos_embed(decoder_dim, arch.grid_size).unsqueeze(0), requires_grad=False
+        )  # [1, 1 + N, Dd], fixed
+        self.decoder_blocks = nn.ModuleList(
+            [Block(decoder_dim, decoder_heads, arch.mlp_ratio) for _ in range(decoder_depth)]
+        )
+        self.decoder_norm = nn.LayerNorm(decoder_dim, eps=1e-6)
+        self.decoder_pred = nn.Linear(decoder_dim, arch.patch_size**2 * 3)
+        for module in (self.decoder_embed, self.decoder_blocks, self.decoder_norm, self.decoder_pred):
+            module.apply(init_weights)
+        nn.init.normal_(self.mask_token, std=0.02)
+
+    def patchify(self, images: torch.Tensor) -> torch.Tensor:
+        """``[B, 3, H, W] -> [B, N, p*p*3]``, patches in row-major order, pixels (p, q, c)."""
+        p = self.encoder.arch.patch_size
+        B, C, H, W = images.shape
+        x = images.reshape(B, C, H // p, p, W // p, p)
+        x = torch.einsum("nchpwq->nhwpqc", x)
+        return x.reshape(B, (H // p) * (W // p), p * p * C)
+
+    def random_masking(self, batch: int, *, device=None, generator: torch.Generator | None = None):
+        """Per-image random split of the patches: ``keep [B, K]``, ``mask [B, N]`` (1: hidden), ``restore [B, N]``."""
+        n = self.encoder.arch.num_patches
+        keep_count = max(1, int(round(n * (1 - self.mask_ratio))))
+        noise = torch.rand(batch, n, device=device, generator=generator)
+        shuffle = noise.argsort(dim=1)
+        restore = shuffle.argsort(dim=1)
+        keep = shuffle[:, :keep_count]
+        mask = torch.ones(batch, n, device=device)
+        mask[:, :keep_count] = 0
+        mask = torch.gather(mask, 1, restore)
+        return keep, mask, restore
+
+    def forward(self, images: torch.Tensor, *, generator: torch.Generator | None = None):
+        """Returns ``(loss, pred [B, N, p*p*3], mask [B, N])`` for normalized images ``[B, 3, H, W]``."""
+        B = images.shape[0]
+        keep, mask, restore = self.random_masking(B, device=images.device, generator=generator)
+        latent = self.encoder.forward_visible(images, keep)  # [B, 1 + K, D]
+        x = self.decoder_embed(latent)  # [B, 1 + K, Dd]
+        n = mask.shape[1]
+        fill = self.mask_token.expand(B, n + 1 - x.shape[1], -1)
+        patches = torch.cat([x[:, 1:], fill], dim=1)  # [B, N, Dd], shuffled order
+        patches = torch.gather(patches, 1, restore.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+        x = torch.cat([x[:, :1], patches], dim=1) + self.decoder_pos_embed  # [B, 1 + N, Dd]
+        for block in self.decoder_blocks:
+            x = block(x)
+        pred = self.decoder_pred(self.decoder_norm(x))[:, 1:]  # [B, N, p*p*3]
+        target = self.patchify(images)
+        if self.norm_pix_loss:
+            mean = target.mean(-1, keepdim=True)
+            var = target.var(-1, keepdim=True)
+            target = (target - mean) / (var + 1e-6) ** 0.5
+        loss = ((pred - target) ** 2).mean(-1)  # [B, N]
+        loss = (loss * mask).sum() / mask.sum()
+        return loss, pred, mask
+
+
+def normalize_frames(
+    frames: torch.Tensor, *, mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD
+) -> torch.Tensor:
+    """uint8 ``[*, H, W, 3]`` frames to normalized float ``[*, 3, H, W]`` (``/255``, then mean/std).
+
+    The same maps as :class:`~rpt_torchrl.vision.LatentVisionTransform` (``ToTensorImage``
+    then ``ObservationNorm``), without resizing.
+
+    Examples:
+        >>> normalize_frames(torch.full((2, 4, 4, 3), 255, dtype=torch.uint8))[0, :, 0, 0]
+        tensor([2.2489, 2.4286, 2.6400])
+    """
+    x = frames.permute(*range(frames.ndim - 3), -1, -3, -2).float().div(255)
+    m = torch.as_tensor(mean, dtype=x.dtype, device=x.device).view(3, 1, 1)
+    s = torch.as_tensor(std, dtype=x.dtype, device=x.device).view(3, 1, 1)
+    return (x - m) / s
+
+
+@dataclasses.dataclass
+class MAEConfig:
+    """What ``rpt-torchrl pretrain-vision`` trains. Defaults fit a 2-core CPU.
+
+    The default is ``vit_tiny``'s width (192, 3 heads) at half its depth (6 blocks), 64 px
+    frames in 8-px patches: about 1 s a step of 64 frames on one busy CPU core, so the
+    2000 default steps take about half an hour; ``steps=200`` gives a usable encoder in minutes.
+
+    Attributes:
+        arch: a named architecture (``vit_tiny``, ``vit_small``, ...).
+        image_size: frames are resized to this side (the datasets' own size if equal).
+        patch_size: patch side in pixels (8 at 64 px: 64 patches a frame).
+        depth: Transformer blocks; 6 by default (half of ``vit_tiny``'s 12, to fit a CPU),
+            whatever ``arch`` is; ``None`` takes the named architecture's depth.
+        steps: optimizer steps.
+        batch_size: frames per step, drawn uniformly from all steps and cameras.
+        lr: peak learning rate of AdamW (after linear warmup, then cosine to 0).
+        weight_decay: AdamW weight decay.
+        warmup_steps: linear warmup steps (``None``: 5% of ``steps``).
+        mask_ratio: hidden fraction of patches.
+        decoder_dim: decoder width.
+        decoder_depth: decoder blocks.
+        decoder_heads: decoder heads.
+        pool: pooling stored with the encoder (``mean``: RPT).
+        seed: seeds initialisation, frame sampling and masks.
+        threads: torch CPU threads (``None``: torch's default; 1 is often faster on a
+            shared 2-core machine, where two OpenMP threads wait on each other).
+        save_every: also write the encoder every this many steps (``None``: at the end only).
+    """
+
+    arch: str = "vit_tiny"
+    image_size: int = 64
+    patch_size: int = 8
+    depth: int | None = 6
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup_steps: int | None = None
+    mask_ratio: float = 0.75
+    decoder_dim: int = 128
+    decoder_depth: int = 2
+    decoder_heads: int = 4
+    pool: str = "mean"
+    seed: int = 0
+    threads: int | None = None
+    save_every: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("image_size", "patch_size", "steps", "batch_size", "decoder_dim", "decoder_depth"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int; got {value!r}.")
+        if self.depth is not None and (not isinstance(self.depth, int) or self.depth < 1):
+            raise ValueError(f"depth must be a positive int or None (the arch's depth); got {self.depth!r}.")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0; got {self.lr}.")
+
+    def build_encoder(self) -> ViTEncoder:
+        """A freshly initialised encoder of this config's shape (seeded by ``seed``)."""
+        torch.manual_seed(self.seed)
+        base = ViTEncoder.from_name(self.arch, image_size=self.image_size, patch_size=self.patch_size, pool=self.pool)
+        if self.depth is None or self.depth == base.arch.depth:
+            return base
+        return ViTEncoder.from_arch(dataclasses.replace(base.arch, depth=self.depth), pool=self.pool)
+
+
+def lr_at(step: int, *, steps: int, warmup: int, lr: float) -> float:
+    """Linear warmup to ``lr`` over ``warmup`` steps, then cosine decay to 0 at ``steps``.
+
+    Examples:
+        >>> [round(lr_at(s, steps=10, warmup=2, lr=1.0), 3) for s in (0, 1, 2, 6, 10)]
+        [0.5, 1.0, 1.0, 0.5, 0.0]
+    """
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    progress = (step - warmup) / max(1, steps - warmup)
+    return lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+class FrameSampler:
+    """Uniform random camera frames from one or more datasets (all steps, all cameras).
+
+    Frames stay memory-mapped on disk; each draw reads ``batch_size`` (row, camera) pairs.
+
+    Args:
+        paths: dataset directories (``rpt-torchrl collect`` output) with camera images.
+
+    Keyword Args:
+        cameras: cameras to draw from (``None``: all the datasets have).
+        generator: seeds the draws.
+    """
+
+    def __init__(
+        self,
+        paths: Sequence[str | os.PathLike],
+        *,
+        cameras: Sequence[str] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        from tensordict import TensorDict
+
+        from rpt_torchrl.data import DatasetError, read_meta
+
+        if isinstance(paths, (str, os.PathLike)):
+            paths = [paths]
+        self.images: list[torch.Tensor] = []
+        self.sources: list[dict[str, Any]] = []
+        for path in paths:
+            meta = read_meta(path)
+            cams = list(cameras) if cameras is not None else list(meta.get("cameras") or [])
+            if not cams:
+                raise DatasetError(
+                    f"{path} has no camera images (collected with from_pixels=False); collect it with --cameras."
+                )
+            data = TensorDict.load_memmap(pathlib.Path(path) / meta["data_dir"])
+            for cam in cams:
+                if image_key(cam) not in data.keys(True, True):
+                    raise DatasetError(f"{path} has no images of camera {cam!r}; it has {meta.get('cameras')}.")
+                self.images.append(data.get(image_key(cam)))
+            self.sources.append({"path": str(path), "task": meta["task"], "num_steps": meta["num_steps"],
+                                 "cameras": cams, "image_size": meta.get("image_size")})
+        sizes = {tuple(img.shape[1:]) for img in self.images}
+        if len(sizes) != 1:
+            raise DatasetError(f"datasets {list(map(str, paths))} have frames of different shapes {sorted(sizes)}.")
+        self.frame_shape = sizes.pop()
+        self.lengths = torch.tensor([img.shape[0] for img in self.images])
+        self.generator = generator
+
+    def __len__(self) -> int:
+        return int(self.lengths.sum())
+
+    def sample(self, batch_size: int) -> torch.Tensor:
+        """``batch_size`` uint8 frames ``[B, H, W, 3]``, drawn uniformly over all frames."""
+        flat = torch.randint(len(self), (batch_size,), generator=self.generator)
+        offsets = torch.cumsum(self.lengths, 0)
+        source = torch.searchsorted(offsets, flat, right=True)
+        out = torch.empty(batch_size, *self.frame_shape, dtype=torch.uint8)
+        for s in source.unique().tolist():
+            sel = (source == s).nonzero().squeeze(-1)
+            rows = flat[sel] - (offsets[s] - self.lengths[s])
+            rows, order = rows.sort()  # sorted reads from the memmap
+            out[sel[order]] = self.images[s][rows]
+        return out
+
+
+def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
+    if images.shape[-1] == size and images.shape[-2] == size:
+        return images
+    return torch.nn.functional.interpolate(images, size=(size, size), mode="bilinear", antialias=True,
+                                           align_corners=False)
+
+
+def save_loss_curve(losses: Sequence[float], path: str | os.PathLike, *, title: str = "MAE loss") -> pathlib.Path:
+    """A PNG of a loss curve (raw and smoothed), written with matplotlib's Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = pathlib.Path(path)
+    steps = list(range(1, len(losses) + 1))
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot(steps, losses, alpha=0.35, label="per step")
+    window = max(1, len(losses) // 50)
+    if window > 1:
+        t = torch.tensor(losses, dtype=torch.float64)
+        smooth = torch.nn.functional.avg_pool1d(t.view(1, 1, -1), window, stride=1).view(-1).tolist()
+        ax.plot(steps[window - 1 :], smooth, label=f"mean of {window}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("masked-patch MSE (normalized pixels)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], seconds: float) -> dict[str, Any]:
+    return {
+        "method": "mae",
+        "datasets": frames.sources,
+        "config": dataclasses.asdict(config),
+        "steps_done": len(losses),
+        "losses": list(losses),
+        "seconds": seconds,
+    }
+
+
+def pretrain_mae(
+    paths: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    config: MAEConfig | None = None,
+    *,
+    progress: bool = True,
+    callback: Callable[[int, float], None] | None = None,
+) -> dict[str, Any]:
+    """Pre-trains an encoder with MAE on the frames of ``paths``; writes it to ``out``.
+
+    Writes ``out`` (our encoder file, atomically, loadable with
+    :func:`~rpt_torchrl.vision.load_encoder`) and ``out`` with suffix ``.loss.png``
+    (the loss curve). The encoder file's ``source`` records the datasets, the config, the
+    loss curve and the run time.
+
+    Args:
+        paths: dataset directories with camera images.
+        out: encoder file to write.
+        config: the hyper-parameters (``None``: :class:`MAEConfig` defaults).
+
+    Keyword Args:
+        progress: show a tqdm bar.
+        callback: called as ``callback(step, loss)`` after each step.
+
+    Returns:
+        A summary: ``out``, ``loss_png``, ``losses``, ``seconds``, ``frames``.
+    """
+    from tqdm.auto import tqdm
+
+    config = config or MAEConfig()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    out = pathlib.Path(out)
+    generator = torch.Generator().manual_seed(config.seed)
+    frames = FrameSampler(paths, generator=generator)
+    encoder = config.build_encoder()
+    model = MAE(encoder, decoder_dim=config.decoder_dim, decoder_depth=config.decoder_depth,
+                decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio)
+    decay = [p for n, p in model.named_parameters() if p.requires_grad and p.ndim >= 2 and "token" not in n]
+    no_decay = [p for n, p in model.named_parameters() if p.requires_grad and (p.ndim < 2 or "token" in n)]
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=config.lr, betas=(0.9, 0.95),
+    )
+    warmup = config.warmup_steps if config.warmup_steps is not None else max(1, config.steps // 20)
+    logger.info("MAE: %s on %d frames from %s, %d steps of %d", encoder.extra_repr(), len(frames),
+                [str(p) for p in paths], config.steps, config.batch_size)
+    losses: list[float] = []
+    start = time.perf_counter()
+    model.train()
+    bar = tqdm(range(config.steps), disable=not progress, desc="pretrain-vision", unit="step")
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, steps=config.steps, warmup=warmup, lr=config.lr)
+        images = _resize(normalize_frames(frames.sample(config.batch_size)), config.image_size)
+        loss, _, _ = model(images, generator=generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        losses.append(float(loss))
+        bar.set_postfix(loss=f"{losses[-1]:.4f}")
+        if callback is not None:
+            callback(step, losses[-1])
+        if config.save_every and (step + 1) % config.save_every == 0 and step + 1 < config.steps:
+            save_encoder(out, encoder, source=_source(frames, config, losses, time.perf_counter() - start))
+            logger.info("MAE: step %d, loss %.4f; wrote %s", step + 1, losses[-1], out)
+    bar.close()
+    seconds = time.perf_counter() - start
+    save_encoder(out, encoder.eval(), mean=IMAGENET_MEAN, std=IMAGENET_STD,
+                 source=_source(frames, config, losses, seconds))
+    png = save_loss_curve(losses, out.with_suffix(".loss.png"),
+                          title=f"MAE {config.arch} {config.image_size}px/{config.patch_size}, batch {config.batch_size}")
+    logger.info("MAE: loss %.4f -> %.4f in %.0f s; wrote %s and %s", losses[0], losses[-1], seconds, out, png)
+    return {"out": out, "loss_png": png, "losses": losses, "seconds": seconds, "frames": len(frames)}
+
+
+__all__ = ["MAE", "MAEConfig", "FrameSampler", "normalize_frames", "pretrain_mae", "lr_at", "save_loss_curve"]
