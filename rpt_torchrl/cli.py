@@ -79,6 +79,134 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_pretrain_vision(args: argparse.Namespace) -> int:
+    import logging
+
+    from rpt_torchrl.vision import MAEConfig, pretrain_mae
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
+    config = MAEConfig(
+        arch=args.arch, image_size=args.image_size, patch_size=args.patch_size,
+        depth=None if args.depth == 0 else args.depth, steps=args.steps, batch_size=args.batch_size,
+        lr=args.lr, seed=args.seed, threads=args.threads, save_every=args.save_every,
+    )
+    result = pretrain_mae(args.data, args.out, config, progress=not args.quiet)
+    losses = result["losses"]
+    print(
+        f"{args.out}: MAE {config.arch} (depth {config.depth or 'named'}) {config.image_size}px/patch "
+        f"{config.patch_size}, {config.steps} steps of {config.batch_size} frames from {result['frames']} in "
+        f"{result['seconds']:.0f} s; loss {losses[0]:.4f} -> {sum(losses[-20:]) / len(losses[-20:]):.4f} "
+        f"(mean of the last 20); curve {result['loss_png']}"
+    )
+    return 0
+
+
+def _cmd_encode(args: argparse.Namespace) -> int:
+    from rpt_torchrl.vision import encode_dataset
+
+    meta = encode_dataset(args.data, args.out, args.encoder, batch_size=args.batch_size,
+                          keep_images=args.keep_images, progress=not args.quiet)
+    enc = meta["encoder"]
+    print(
+        f"{args.out}: {meta['num_steps']} steps encoded by {enc['name']} ({enc['pool']} pool, "
+        f"{len(enc['cameras'])} cameras x {meta['latent_dim']} dims, sha256 {enc['sha256'][:12]})"
+    )
+    return 0
+
+
+def _add_vision_commands(sub) -> None:
+    from rpt_torchrl.vision.mae import MAEConfig
+
+    d = MAEConfig()
+    pre = sub.add_parser("pretrain-vision", help="in-domain MAE pre-training of a ViT encoder on dataset frames")
+    pre.add_argument("--data", nargs="+", required=True, help="dataset directories with camera images")
+    pre.add_argument("--out", required=True, help="encoder file to write (and OUT.loss.png beside it)")
+    pre.add_argument("--arch", default=d.arch, choices=["vit_tiny", "vit_small", "vit_base", "vit_large"])
+    pre.add_argument("--depth", type=int, default=d.depth,
+                     help=f"Transformer blocks (default {d.depth}, half of vit_tiny, to fit a CPU; 0: the arch's own)")
+    pre.add_argument("--image-size", type=int, default=d.image_size)
+    pre.add_argument("--patch-size", type=int, default=d.patch_size)
+    pre.add_argument("--steps", type=int, default=d.steps)
+    pre.add_argument("--batch-size", type=int, default=d.batch_size)
+    pre.add_argument("--lr", type=float, default=d.lr, help="peak AdamW learning rate (warmup, then cosine)")
+    pre.add_argument("--seed", type=int, default=d.seed)
+    pre.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 is faster on a busy 2-core box)")
+    pre.add_argument("--save-every", type=int, default=None, help="also write the encoder every N steps")
+    pre.add_argument("--quiet", action="store_true", help="no progress bar")
+    pre.add_argument("--verbose", action="store_true", help="log progress messages")
+    pre.set_defaults(func=_cmd_pretrain_vision)
+
+    enc = sub.add_parser("encode", help="write a copy of a dataset with frozen-encoder latents instead of pixels")
+    enc.add_argument("--data", required=True, help="dataset directory to encode")
+    enc.add_argument("--encoder", required=True, help="ENCODER.pt (pretrain-vision output) or mvp:CHECKPOINT.pth")
+    enc.add_argument("--out", required=True, help="output dataset directory")
+    enc.add_argument("--keep-images", action="store_true", help="keep the camera images next to the latents")
+    enc.add_argument("--batch-size", type=int, default=256, help="steps per encoder call (one image per camera each)")
+    enc.add_argument("--quiet", action="store_true", help="no progress bar")
+    enc.set_defaults(func=_cmd_encode)
+
+
+def _train_config(args: argparse.Namespace):
+    from rpt_torchrl.train import TrainConfig
+
+    return TrainConfig(
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+        warmup_epochs=args.epochs / 6 if args.warmup_epochs is None else args.warmup_epochs,
+        val_fraction=args.val_fraction, seed=args.seed, bf16=args.bf16,
+        logger=args.logger,
+    )
+
+
+def _cmd_pretrain(args: argparse.Namespace) -> int:
+    from rpt_torchrl.models import RPTConfig, parse_overrides
+    from rpt_torchrl.train import pretrain
+    from rpt_torchrl.train.distributed import init_distributed
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    info = init_distributed()
+    summary = pretrain(args.data, args.out, model_config=RPTConfig(**parse_overrides(args.config)),
+                       train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
+                       progress=not args.quiet, dist_info=info)
+    if info.is_main:
+        val = summary["validation"] or {}
+        figures = (f"; validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} predicting the mean"
+                   if val else "")
+        state = "finished" if summary["finished"] else "stopped (resume with --resume)"
+        print(f"{args.out}: pre-training {state} at step {summary['step']}/{summary['total_steps']} in "
+              f"{summary['elapsed_s']:.0f} s, train loss {summary['final_train_loss']:.4f}{figures}")
+    return 0
+
+
+def _add_training_arguments(parser: argparse.ArgumentParser, *, epochs: int, batch_size: int) -> None:
+    parser.add_argument("--out", required=True, help="run directory (checkpoint.pt, summary.json, logs/, curves.png)")
+    parser.add_argument("--config", nargs="*", default=[], metavar="NAME=VALUE",
+                        help="RPTConfig fields, e.g. hidden_dim=128 context_length=8 masking=timestep")
+    parser.add_argument("--epochs", type=int, default=epochs)
+    parser.add_argument("--batch-size", type=int, default=batch_size, help="windows per step, over all processes")
+    parser.add_argument("--lr", type=float, default=4e-4)
+    parser.add_argument("--weight-decay", type=float, default=0.01)
+    parser.add_argument("--warmup-epochs", type=float, default=None, help="default: a sixth of --epochs (paper: 50/300)")
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
+    parser.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    parser.add_argument("--stop-after", type=int, default=None, help="stop after this many steps (resume later)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_training_commands(sub) -> None:
+    pre = sub.add_parser("pretrain", help="masked sensorimotor pre-training on encoded datasets "
+                                          "(under torchrun: DistributedDataParallel)")
+    pre.add_argument("--data", nargs="+", required=True, help="encoded dataset directories (rpt-torchrl encode)")
+    _add_training_arguments(pre, epochs=30, batch_size=64)
+    pre.set_defaults(func=_cmd_pretrain)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rpt-torchrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -114,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument("--episodes", type=int, default=4, help="episodes collected per task")
     pipeline.add_argument("--quiet", action="store_true", help="no progress bars")
     pipeline.set_defaults(func=_cmd_pipeline)
+
+    _add_vision_commands(sub)
+    _add_training_commands(sub)
     return parser
 
 

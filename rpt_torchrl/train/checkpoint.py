@@ -1,0 +1,94 @@
+"""Training checkpoints: written atomically, read with a clear error, random state included."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import random
+import tempfile
+from typing import Any
+
+import numpy as np
+import torch
+
+CHECKPOINT_FORMAT = "rpt_torchrl.checkpoint"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+class CheckpointError(ValueError):
+    """A file is not a readable rpt_torchrl training checkpoint; the message says why."""
+
+
+def save_atomic(payload: Any, path: str | os.PathLike) -> pathlib.Path:
+    """``torch.save`` to a temporary file in the same directory, fsync, then rename over ``path``.
+
+    A crash leaves either the old file or the new one, never a truncated checkpoint.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, *, kind: str | None = None) -> dict[str, Any]:
+    """Reads a checkpoint written by our training loops (a run directory or the file itself).
+
+    Args:
+        path: ``RUN/`` or ``RUN/checkpoint.pt``.
+
+    Keyword Args:
+        kind: expected ``"pretrain"`` or ``"finetune"``; ``None`` accepts either.
+    """
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_FILE
+    if not path.exists():
+        raise CheckpointError(f"{path} does not exist: pass a run directory written by `rpt-torchrl pretrain` "
+                              "or `rpt-torchrl finetune` (it holds checkpoint.pt).")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 -- any failure means the file is not ours or is damaged
+        raise CheckpointError(f"{path} cannot be read as a checkpoint ({err}).") from err
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not an rpt_torchrl checkpoint (no format={CHECKPOINT_FORMAT!r} field).")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {payload.get('version')!r}; this rpt_torchrl reads "
+                              f"version {CHECKPOINT_VERSION}.")
+    if kind is not None and payload.get("kind") != kind:
+        raise CheckpointError(f"{path} is a {payload.get('kind')!r} checkpoint, expected {kind!r}.")
+    return payload
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, numpy and torch random states (what an exact resume needs)."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {
+        "python": random.getstate(),
+        # As a tensor, so that the checkpoint loads with weights_only=True.
+        "numpy": [name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)],
+        "torch": torch.get_rng_state(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restores what :func:`rng_state` captured."""
+    random.setstate(_as_python_state(state["python"]))
+    name, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+
+
+def _as_python_state(state: Any) -> tuple:
+    # torch.load turns tuples into lists; random.setstate wants (version, tuple, gauss).
+    version, internal, gauss = state
+    return (version, tuple(internal), gauss)
