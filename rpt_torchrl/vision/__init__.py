@@ -17,6 +17,7 @@ from rpt_torchrl.vision.checkpoint import (
     load_mvp_encoder,
     save_encoder,
 )
+from rpt_torchrl.vision.encode import encode_dataset
 from rpt_torchrl.vision.mae import MAE, FrameSampler, MAEConfig, normalize_frames, pretrain_mae
 from rpt_torchrl.vision.probe import linear_probe, probe_dataset
 from rpt_torchrl.vision.transform import LatentVisionTransform
@@ -41,6 +42,7 @@ __all__ = [
     "normalize_frames",
     "pretrain_mae",
     "LatentVisionTransform",
+    "encode_dataset",
     "linear_probe",
     "probe_dataset",
 ]
