@@ -343,7 +343,8 @@ def load_encoder(spec: str, *, pool: str | None = None) -> tuple[ViTEncoder, dic
     The identity is what ``meta.json`` of an encoded dataset records: ``spec``, ``kind``,
     ``name`` (the file name), ``sha256`` of the file, ``arch``, ``pool``, ``image_size``,
     ``mean``/``std`` the inputs are normalized with, ``embed_dim``, and ``source`` (how the
-    weights came about, for our files).
+    weights came about, for our files; the loss curve reduced to ``final_loss``, the mean of
+    the last 20 steps).
 
     Args:
         spec: ``"PATH"`` or ``"mvp:PATH"``.
@@ -361,7 +362,11 @@ def load_encoder(spec: str, *, pool: str | None = None) -> tuple[ViTEncoder, dic
     else:
         path = pathlib.Path(spec)
         encoder, payload = load_encoder_file(path, pool=pool)
-        mean, std, kind, source = payload["mean"], payload["std"], FILE_FORMAT, payload["source"]
+        source = {k: v for k, v in payload["source"].items() if k != "losses"}  # the curve stays in the file
+        losses = payload["source"].get("losses") or []
+        if losses:
+            source["final_loss"] = sum(losses[-20:]) / len(losses[-20:])
+        mean, std, kind = payload["mean"], payload["std"], FILE_FORMAT
     identity = {
         "spec": spec,
         "kind": kind,

@@ -393,7 +393,7 @@ def pretrain_mae(
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
-        losses.append(float(loss))
+        losses.append(loss.detach().item())
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
         if callback is not None:
             callback(step, losses[-1])
