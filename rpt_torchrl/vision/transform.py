@@ -189,7 +189,8 @@ class LatentVisionTransform(Compose):
 
     Args:
         encoder: a :class:`ViTEncoder` (its ``pool`` decides the token); set to eval mode,
-            ``requires_grad_(False)``, and moved to the device of the data it meets.
+            ``requires_grad_(False)``; it and the normalization move to the device of the
+            frames they meet (or call ``.to(device)`` once, as for any transform).
         in_keys: camera image entries; defaults to all of :data:`rpt_torchrl.keys.CAMERAS`.
         out_key: where the latents go.
 
@@ -262,6 +263,20 @@ class LatentVisionTransform(Compose):
         self.image_size = size
         self.mean = tuple(float(m) for m in mean)
         self.std = tuple(float(s) for s in std)
+
+    def _follow_device(self, tensordict: TensorDictBase) -> None:
+        frames = tensordict.get(self.image_keys[0], None)
+        norm = self.transforms[3]
+        if isinstance(frames, torch.Tensor) and frames.device != norm.loc.device:
+            self.to(frames.device)  # normalization buffers and encoder go where the data is
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._follow_device(next_tensordict)
+        return super()._call(next_tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._follow_device(tensordict)
+        return super().forward(tensordict)
 
     @property
     def encoder(self) -> ViTEncoder:
