@@ -140,9 +140,11 @@ def infer_arch(state_dict: Mapping[str, torch.Tensor], *, name_hint: str | None 
         Traceback (most recent call last):
         ...
         rpt_torchrl.vision.checkpoint.CheckpointError: embed_dim=64 is not a named architecture's width ...
-        >>> arch = infer_arch({k: torch.empty(v.shape) for k, v in ViTEncoder.from_name("vit_base").state_dict().items()})
+        >>> with torch.device("meta"):  # shapes only, no memory
+        ...     shapes = ViTEncoder.from_name("vit_base", image_size=256).state_dict()
+        >>> arch = infer_arch(shapes)
         >>> arch.embed_dim, arch.depth, arch.num_heads, arch.image_size
-        (768, 12, 12, 224)
+        (768, 12, 12, 256)
     """
     state = dict(state_dict)
     embed_dim = _shape(state, "cls_token")[-1]

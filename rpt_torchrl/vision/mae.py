@@ -405,7 +405,7 @@ def pretrain_mae(
     save_encoder(out, encoder.eval(), mean=IMAGENET_MEAN, std=IMAGENET_STD,
                  source=_source(frames, config, losses, seconds))
     png = save_loss_curve(losses, out.with_suffix(".loss.png"),
-                          title=f"MAE {config.arch} {config.image_size}px/{config.patch_size}, batch {config.batch_size}")
+                          title=f"MAE {config.arch} depth {encoder.arch.depth}, {config.image_size}px/{config.patch_size}, batch {config.batch_size}")
     logger.info("MAE: loss %.4f -> %.4f in %.0f s; wrote %s and %s", losses[0], losses[-1], seconds, out, png)
     return {"out": out, "loss_png": png, "losses": losses, "seconds": seconds, "frames": len(frames)}
 
