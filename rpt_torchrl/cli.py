@@ -180,6 +180,44 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_finetune(args: argparse.Namespace) -> int:
+    from rpt_torchrl.models import RPTConfig, parse_overrides, parse_trainable
+    from rpt_torchrl.train.finetune import SCRATCH, finetune
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    overrides = parse_overrides(args.config)
+    if args.init != SCRATCH and overrides:
+        raise ValueError("--config sets the architecture of --init scratch only; a pre-trained run brings its own.")
+    summary = finetune(args.data, args.out, init=args.init, trainable=parse_trainable(args.trainable),
+                       episodes=args.episodes, model_config=RPTConfig(**overrides) if args.init == SCRATCH else None,
+                       train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
+                       progress=not args.quiet)
+    val = summary["validation"]
+    state = "finished" if summary["finished"] else "stopped (resume with --resume)"
+    print(f"{args.out}: fine-tuning ({summary['init']}, trainable={summary['trainable']}: "
+          f"{summary['trainable_parameters']} parameters) on {summary['train_episodes']} demos {state} at step "
+          f"{summary['step']}/{summary['total_steps']} in {summary['elapsed_s']:.0f} s, train BC loss "
+          f"{summary['final_train_loss']:.4f}" + (f", validation {val['bc_loss']:.4f}" if val else ""))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from rpt_torchrl.evaluate import evaluate
+
+    result = evaluate(args.policy, task=args.task, episodes=args.episodes, seed=args.seed, out=args.out,
+                      workers=args.workers, replan_interval=args.replan_interval,
+                      temporal_ensemble=args.temporal_ensemble, video=args.video, encoder=args.encoder,
+                      progress=not args.quiet)
+    low, high = result["ci95"]
+    print(f"{args.task}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
+          f"(95% CI {low:.1%}-{high:.1%}), seeds {result['seeds'][0]}..{result['seeds'][1]}, "
+          f"{result['elapsed_s']:.0f} s -> {args.out}/results.json")
+    return 0
+
+
 def _add_training_arguments(parser: argparse.ArgumentParser, *, epochs: int, batch_size: int) -> None:
     parser.add_argument("--out", required=True, help="run directory (checkpoint.pt, summary.json, logs/, curves.png)")
     parser.add_argument("--config", nargs="*", default=[], metavar="NAME=VALUE",
@@ -205,6 +243,29 @@ def _add_training_commands(sub) -> None:
     pre.add_argument("--data", nargs="+", required=True, help="encoded dataset directories (rpt-torchrl encode)")
     _add_training_arguments(pre, epochs=30, batch_size=64)
     pre.set_defaults(func=_cmd_pretrain)
+
+    fine = sub.add_parser("finetune", help="behaviour cloning of an action-chunk actor (RPT or from scratch)")
+    fine.add_argument("--data", nargs="+", required=True, help="encoded demonstration datasets")
+    fine.add_argument("--init", required=True, help="a pre-training run directory, or 'scratch'")
+    fine.add_argument("--trainable", default="all", help="all (full), head (linear probe) or K (last K blocks)")
+    fine.add_argument("--episodes", type=int, default=None, help="use the first N demonstrations")
+    _add_training_arguments(fine, epochs=30, batch_size=64)
+    fine.set_defaults(func=_cmd_finetune)
+
+    ev = sub.add_parser("evaluate", help="success rate of a fine-tuned actor over seeded episodes")
+    ev.add_argument("--policy", required=True, help="a fine-tuning run directory")
+    ev.add_argument("--task", required=True, choices=["pick", "bin_pick", "stack", "destack"])
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--seed", type=int, default=1_000_000, help="base seed; episode i is seeded SEED + i")
+    ev.add_argument("--out", required=True)
+    ev.add_argument("--workers", type=int, default=2, help="ParallelEnv processes")
+    ev.add_argument("--replan-interval", type=int, default=None, help="actions executed per chunk (default: all)")
+    ev.add_argument("--temporal-ensemble", type=float, default=None, metavar="DECAY",
+                    help="query every step and ensemble overlapping chunks (ACT's m, e.g. 0.01)")
+    ev.add_argument("--video", type=int, default=0, help="episodes to save as GIFs")
+    ev.add_argument("--encoder", default=None, help="the encoder file, if it moved since encoding")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=_cmd_evaluate)
 
 
 def build_parser() -> argparse.ArgumentParser:

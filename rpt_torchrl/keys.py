@@ -26,6 +26,15 @@ SUCCESS_KEY = "success"
 PRIVILEGED = "privileged"
 
 
+CONTEXT = "context"
+"""Root of the context window the actor reads: ``(CONTEXT, "latent"|"state"|"action"|"valid")``,
+each ``[*B, T, …]`` with ``T`` past steps ending at the current one."""
+CONTEXT_LATENT_KEY = (CONTEXT, "latent")
+CONTEXT_STATE_KEY = (CONTEXT, "state")
+CONTEXT_ACTION_KEY = (CONTEXT, "action")
+CONTEXT_VALID_KEY = (CONTEXT, "valid")
+
+
 def image_key(camera: str) -> tuple[str, str, str]:
     """The key of one camera's image, e.g. ``("observation", "image", "hand")``."""
     return (*IMAGE_KEY, camera)

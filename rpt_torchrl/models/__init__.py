@@ -1,7 +1,10 @@
-"""The sensorimotor Transformer of RPT: config, tokenizer, masks, trunk and model."""
+"""The sensorimotor Transformer of RPT: config, tokenizer, masks, trunk, masked model, chunk actor."""
+
+from rpt_torchrl.models.actor import ActionChunkActor, StandardizedSquaredError
 
 from rpt_torchrl.models.config import MASKING_STRATEGIES, RPTConfig, parse_overrides
 from rpt_torchrl.models.masking import MASK_SAMPLERS, causal_mask, modality_mask, timestep_mask, token_mask
+from rpt_torchrl.models.freeze import parse_trainable, set_trainable
 from rpt_torchrl.models.normalization import Standardizer
 from rpt_torchrl.models.sensorimotor import (
     MASK_KEY,
@@ -14,6 +17,7 @@ from rpt_torchrl.models.tokenizer import SensorimotorTokenizer
 from rpt_torchrl.models.transformer import Block, Trunk
 
 __all__ = [
+    "ActionChunkActor", "StandardizedSquaredError", "set_trainable", "parse_trainable",
     "MASKING_STRATEGIES", "MASK_SAMPLERS", "MASK_KEY", "PREDICTION_KEY", "TARGET_KEY",
     "RPTConfig", "parse_overrides", "Standardizer", "SensorimotorTokenizer", "Block", "Trunk",
     "SensorimotorTransformer", "MaskedSensorimotorModel",

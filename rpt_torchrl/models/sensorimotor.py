@@ -64,12 +64,20 @@ class SensorimotorTransformer(nn.Module):
             norms[name].set_statistics(mean=stats["mean"], std=stats["std"])
 
     def hidden(self, latent: torch.Tensor, state: torch.Tensor, action: torch.Tensor,
-               mask: torch.Tensor | None) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Trunk outputs ``[B, T, M, D]`` and the standardized inputs (one per modality)."""
+               mask: torch.Tensor | None, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Trunk outputs ``[B, T, M, D]`` and the standardized inputs (one per modality).
+
+        ``valid`` (bool ``[B, T]``) marks the steps that exist: padding before an episode's
+        first step is left out of attention, so whatever it holds cannot matter.
+        """
         inputs = self.tokenizer.normalize(latent, state, action)
         tokens = self.tokenizer.embed(inputs, mask)  # [B, T*M, D]
-        out = self.trunk(tokens)
         batch, steps = state.shape[:2]
+        attn_mask = None
+        if valid is not None:
+            keys = valid[:, :, None].expand(batch, steps, self.config.num_modalities).reshape(batch, 1, 1, -1)
+            attn_mask = keys  # [B, 1, 1, T*M]: every query sees the valid keys only
+        out = self.trunk(tokens, attn_mask)
         return out.view(batch, steps, self.config.num_modalities, -1), inputs
 
     def forward(self, latent: torch.Tensor, state: torch.Tensor, action: torch.Tensor,

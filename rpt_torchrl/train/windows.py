@@ -5,10 +5,21 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from rpt_torchrl.data.dataset import TrajectoryDataset
-from rpt_torchrl.keys import EPISODE_KEY
+from rpt_torchrl.keys import (
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    CHUNK_KEY,
+    CONTEXT_ACTION_KEY,
+    CONTEXT_LATENT_KEY,
+    CONTEXT_STATE_KEY,
+    CONTEXT_VALID_KEY,
+    EPISODE_KEY,
+    LATENT_KEY,
+    STATE_KEY,
+)
 
 
 def split_episodes(episodes: torch.Tensor, val_fraction: float, *, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -75,3 +86,47 @@ def tiled_windows(data: TensorDictBase, length: int, *, stride: int | None = Non
 
 def steps_per_epoch(windows: int, batch_size: int) -> int:
     return max(1, math.ceil(windows / batch_size))
+
+
+def context_windows(data: TensorDictBase, rows: torch.Tensor, *, context: int, chunk: int) -> TensorDictBase:
+    """Fine-tuning samples ending at the given rows: a context and the action chunk to predict.
+
+    For row ``i`` (step ``t`` of its episode) the context holds steps ``t-T+1 … t`` under
+    ``("context", "latent"|"state"|"action"|"valid")`` exactly as
+    :class:`~rpt_torchrl.policy.SensorimotorContext` builds them in the env: slots before the
+    episode's first step are zeros with ``valid=False``, and step ``t``'s own action is a
+    zero placeholder. The target ``("vla_action", "chunk")`` ``[N, chunk, 8]`` holds actions
+    ``t … t+chunk-1``, cut at the episode's end and flagged in ``action_is_pad`` — built by
+    TorchRL's ``ActionChunkTransform`` from the window and its done state. Every step of an
+    episode is a target, including the first ``T-1``.
+    """
+    from torchrl.envs.transforms import ActionChunkTransform
+
+    episodes = data.get(EPISODE_KEY)
+    boundary = torch.ones(len(episodes), dtype=torch.bool)
+    boundary[1:] = episodes[1:] != episodes[:-1]
+    starts_all = torch.cummax(torch.where(boundary, torch.arange(len(episodes)), 0), 0).values
+    last = torch.ones(len(episodes), dtype=torch.bool)
+    last[:-1] = episodes[1:] != episodes[:-1]
+    ends_all = torch.flip(torch.cummin(torch.flip(torch.where(last, torch.arange(len(episodes)), len(episodes)), [0]), 0).values, [0])
+    rows = rows.long()
+    start, end = starts_all[rows, None], ends_all[rows, None]
+    index = rows[:, None] + torch.arange(-(context - 1), chunk)[None, :]  # [N, T + H - 1]
+    window = data.select(LATENT_KEY, STATE_KEY, ACTION_KEY)[index.clamp(start, end).flatten()]
+    window = window.reshape(len(rows), index.shape[1])
+    window.set(("next", "done"), (index == end)[..., None])
+    window = ActionChunkTransform(chunk)(window)
+    valid = index[:, :context] >= start
+    keep = valid[..., None]
+    ctx = window[:, :context]
+    actions = torch.where(keep, ctx.get(ACTION_KEY), 0.0)
+    actions[:, -1] = 0.0  # the action to choose: never an input
+    out = TensorDict({
+        CONTEXT_LATENT_KEY: torch.where(keep[..., None], ctx.get(LATENT_KEY), 0.0),
+        CONTEXT_STATE_KEY: torch.where(keep, ctx.get(STATE_KEY), 0.0),
+        CONTEXT_ACTION_KEY: actions,
+        CONTEXT_VALID_KEY: valid,
+        CHUNK_KEY: window.get(CHUNK_KEY)[:, context - 1],
+        ACTION_IS_PAD_KEY: window.get(ACTION_IS_PAD_KEY)[:, context - 1],
+    }, [len(rows)])
+    return out

@@ -1,0 +1,172 @@
+"""Success-rate evaluation of a policy over seeded episodes (``rpt-torchrl evaluate``)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import pathlib
+import time
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from rpt_torchrl.data.format import write_json_atomic
+from rpt_torchrl.keys import CAMERAS, EPISODE_KEY, SUCCESS_KEY, image_key
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED = 1_000_000
+"""Default base seed of evaluation episodes: far from collection seeds, so layouts are unseen."""
+
+
+def wilson_interval(successes: int, trials: int, *, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95% by default); ``(0, 1)`` for no trials.
+
+    Examples:
+        >>> [round(x, 3) for x in wilson_interval(8, 16)]
+        [0.28, 0.72]
+        >>> wilson_interval(0, 10)[0], round(wilson_interval(10, 10)[1], 6)
+        (0.0, 1.0)
+    """
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_episodes: int = 0,
+                 cameras=CAMERAS, progress: bool = False) -> tuple[list[dict[str, Any]], dict[int, list]]:
+    """Steps a batched env (from :func:`~rpt_torchrl.policy.batched_policy_env`) until episodes
+    ``0 … episodes-1`` are done; returns one record per episode and the frames of the first
+    ``video_episodes`` (``{id: [step frames {camera: HxWx3}]}``)."""
+    from tqdm.auto import tqdm
+
+    results: dict[int, dict[str, Any]] = {}
+    frames: dict[int, list] = {}
+    running: dict[int, dict[str, Any]] = {}
+    bar = tqdm(total=episodes, desc="evaluate", unit="ep", disable=not progress)
+    td = env.reset()
+    with torch.no_grad():
+        while len(results) < episodes:
+            td = policy(td)
+            td, root = env.step_and_maybe_reset(td)
+            ids = td.get(EPISODE_KEY).reshape(-1).tolist()
+            success = td.get(("next", SUCCESS_KEY)).reshape(len(ids), -1).any(-1).tolist()
+            done = td.get(("next", "done")).reshape(len(ids), -1).any(-1).tolist()
+            for i, ep in enumerate(ids):
+                if ep < 0 or ep >= episodes or ep in results:
+                    continue
+                rec = running.setdefault(ep, {"episode": ep, "success": False, "steps": 0})
+                rec["success"] |= bool(success[i])
+                rec["steps"] += 1
+                if ep < video_episodes:
+                    frames.setdefault(ep, []).append(
+                        {c: td.get(("next", *image_key(c)))[i].cpu().numpy() for c in cameras})
+                if done[i]:
+                    results[ep] = running.pop(ep)
+                    bar.update(1)
+            # Carry what the policy keeps between steps (MultiStepActorWrapper's cached chunk and
+            # counter): ParallelEnv's next root holds only the env's own entries.
+            for key in td.keys():
+                if key != "next" and key not in root.keys():
+                    root.set(key, td.get(key))
+            td = root
+    bar.close()
+    return [results[e] for e in sorted(results)], frames
+
+
+def evaluate(
+    policy_run: str | os.PathLike,
+    *,
+    task: str,
+    episodes: int = 50,
+    seed: int = EVAL_SEED,
+    out: str | os.PathLike,
+    workers: int = 2,
+    replan_interval: int | None = None,
+    temporal_ensemble: float | None = None,
+    video: int = 0,
+    encoder: str | None = None,
+    parallel: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Success rate of a fine-tuned actor on ``episodes`` seeded episodes, with a 95% Wilson interval.
+
+    Episode ``i`` is seeded ``seed + i``; seeds used by the fine-tuning data are refused, so
+    evaluation layouts are unseen. The vision encoder is the one the run's data was encoded
+    with (its file is checked by sha256). Writes ``results.json`` (and GIFs of the first
+    ``video`` episodes) into ``out``.
+
+    Keyword Args:
+        task: the task to run.
+        episodes: number of evaluation episodes.
+        seed: base seed of the evaluation episodes.
+        out: output directory.
+        workers: env workers (``ParallelEnv`` processes, each with its own encoder copy).
+        replan_interval: actions executed per chunk (default: the chunk size, as in the paper).
+        temporal_ensemble: ensemble every step's chunk with this decay instead.
+        video: episodes to record.
+        encoder: the encoder file if it moved since encoding (``PATH`` or ``mvp:PATH``).
+        parallel: ``ParallelEnv`` workers (``False``: ``SerialEnv``, in this process).
+    """
+    from rpt_torchrl.data.format import read_meta
+    from rpt_torchrl.policy import batched_policy_env, make_policy
+    from rpt_torchrl.train.finetune import load_actor
+    from rpt_torchrl.vision import load_encoder
+    from rpt_torchrl.viz import save_gif, side_by_side
+
+    actor, payload = load_actor(policy_run)
+    identity = payload["encoder"] or {}
+    spec = encoder or identity.get("spec")
+    if spec is None:
+        raise ValueError(f"{policy_run} does not record its vision encoder: pass --encoder PATH (or mvp:PATH).")
+    vision, loaded = load_encoder(spec)
+    if identity.get("sha256") and loaded.get("sha256") != identity["sha256"]:
+        raise ValueError(f"the encoder {spec} is not the one the fine-tuning data was encoded with "
+                         f"(sha256 {loaded.get('sha256', '?')[:12]} vs {identity['sha256'][:12]}): pass that encoder.")
+    metas = [read_meta(p) for p in payload["data"]["paths"]]
+    used = {e["seed"] for m in metas for e in m.get("episodes", []) if "seed" in e}
+    clash = sorted(used & set(range(seed, seed + episodes)))
+    if clash:
+        raise ValueError(f"evaluation seeds {seed}..{seed + episodes - 1} overlap the training demonstrations' seeds "
+                         f"(e.g. {clash[:5]}): choose another --seed.")
+    image_size = metas[0].get("image_size", loaded.get("image_size", 64))
+    cameras = tuple(actor.config.cameras)
+    env = batched_policy_env(task, num_envs=min(workers, episodes), episodes=episodes, seed=seed, parallel=parallel,
+                             encoder=vision, context_length=actor.config.context_length, cameras=cameras,
+                             image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"])
+    policy = make_policy(actor, chunk_size=actor.chunk_size, replan_interval=replan_interval,
+                         temporal_ensemble=temporal_ensemble)
+    start = time.perf_counter()
+    try:
+        records, frames = run_episodes(env, policy, episodes=episodes, video_episodes=video, cameras=cameras,
+                                       progress=progress)
+    finally:
+        env.close()
+    elapsed = time.perf_counter() - start
+    for rec in records:
+        rec["seed"] = seed + rec["episode"]
+    successes = sum(r["success"] for r in records)
+    low, high = wilson_interval(successes, len(records))
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    videos = []
+    for ep, steps in sorted(frames.items()):
+        clip = side_by_side({c: [f[c] for f in steps] for c in cameras})
+        videos.append(str(save_gif(clip, out / f"episode_{ep:04d}.gif")))
+    result = {
+        "task": task, "policy": str(pathlib.Path(policy_run).resolve()), "init": payload["init"],
+        "trainable": str(payload["trainable"]), "episodes": len(records), "successes": successes,
+        "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
+        "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,
+        "temporal_ensemble": temporal_ensemble, "encoder": identity, "workers": workers,
+        "elapsed_s": round(elapsed, 1), "steps": sum(r["steps"] for r in records),
+        "train_demos": len(payload["demos"]["train"]), "per_episode": records, "videos": videos,
+    }
+    write_json_atomic(out / "results.json", result)
+    return result
