@@ -59,23 +59,15 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_pipeline(args: argparse.Namespace) -> int:
-    # The full RPT pipeline lands stage by stage (collect -> encode -> pre-train -> fine-tune
-    # -> evaluate). Today it runs the stages that exist: a small dataset per task, and a
-    # contact sheet of one rendered expert episode per task.
-    import pathlib
+    from rpt_torchrl.pipeline import run_pipeline
 
-    from rpt_torchrl.data import CollectConfig, collect
-
-    out = pathlib.Path(args.out)
-    for task in ("pick", "bin_pick", "stack", "destack"):
-        config = CollectConfig(task, args.episodes, image_size=args.image_size, seed=args.seed)
-        meta = collect(config, out / "data" / task, command=f"rpt-torchrl pipeline --out {out}", progress=not args.quiet)
-        print(f"{task}: {meta['num_episodes']} episodes, {meta['num_steps']} steps -> {out / 'data' / task}")
-        ns = argparse.Namespace(
-            task=task, out=out / "frames" / f"{task}.png", seed=args.seed, image_size=args.image_size,
-            cameras=("hand", "left", "right"), columns=8, noise=True,
-        )
-        _cmd_render(ns)
+    report = run_pipeline(args.out, preset=args.preset, task=args.task, encoder=args.encoder, seed=args.seed,
+                          progress=not args.quiet, echo=print)
+    for name, r in report["success_rate"].items():
+        low, high = r["ci95"]
+        print(f"{name}: {args.task} success {r['successes']}/{r['episodes']} = "
+              f"{r['rate']:.1%} (95% CI {low:.1%}-{high:.1%})")
+    print(f"report: {args.out}/report.md")
     return 0
 
 
@@ -296,11 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--quiet", action="store_true", help="no progress bar")
     col.set_defaults(func=_cmd_collect, record_command=True)
 
-    pipeline = sub.add_parser("pipeline", help="the whole pipeline at a small default size")
+    pipeline = sub.add_parser("pipeline", help="the whole method: collect, vision, encode, pre-train, "
+                                                 "fine-tune RPT and scratch, evaluate, report")
     pipeline.add_argument("--out", default="runs/pipeline")
+    pipeline.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
+                          help="tiny: wiring check in minutes; small: learns on a CPU in under an hour; full: GPU")
+    pipeline.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"],
+                          help="fine-tuning and evaluation task")
+    pipeline.add_argument("--encoder", default=None, help="mvp:PATH to use an MVP checkpoint instead of in-domain MAE")
     pipeline.add_argument("--seed", type=int, default=0)
-    pipeline.add_argument("--image-size", type=int, default=64)
-    pipeline.add_argument("--episodes", type=int, default=4, help="episodes collected per task")
     pipeline.add_argument("--quiet", action="store_true", help="no progress bars")
     pipeline.set_defaults(func=_cmd_pipeline)
 

@@ -67,7 +67,8 @@ class TrajectoryDataset(TensorDictReplayBuffer):
         )
 
 
-def load_dataset(paths: str | os.PathLike | Sequence[str | os.PathLike], **kwargs) -> TrajectoryDataset:
+def load_dataset(paths: str | os.PathLike | Sequence[str | os.PathLike], *, keys: Sequence | None = None,
+                 **kwargs) -> TrajectoryDataset:
     """Opens one dataset (memory-mapped) or several (concatenated) as a replay buffer.
 
     Several datasets (e.g. pick + bin_pick for pre-training) are concatenated in memory with
@@ -75,6 +76,10 @@ def load_dataset(paths: str | os.PathLike | Sequence[str | os.PathLike], **kwarg
 
     Args:
         paths: a dataset directory, or a list of them.
+
+    Keyword Args:
+        keys: keep only these entries (e.g. latents, state, action and episode: tasks differ
+            in their privileged entries, so combining pick with bin_pick needs a selection).
         **kwargs: passed to :class:`~torchrl.data.TensorDictReplayBuffer` (``sampler``,
             ``batch_size``, ``transform``, ...).
 
@@ -96,16 +101,18 @@ def load_dataset(paths: str | os.PathLike | Sequence[str | os.PathLike], **kwarg
     parts = []
     for path, meta in zip(paths, metas):
         try:
-            parts.append(TensorDict.load_memmap(path / meta["data_dir"]))
+            part = TensorDict.load_memmap(path / meta["data_dir"])
+            parts.append(part.select(*keys) if keys is not None else part)
         except Exception as err:  # noqa: BLE001 -- any failure here means damaged files
             raise DatasetError(f"{path}: the stored steps cannot be read ({err}); collect the dataset again.") from err
     if len(parts) == 1:
         return TrajectoryDataset(data=parts[0], metadata=metas[0], **kwargs)
-    keys = [set(p.keys(True, True)) for p in parts]
-    if any(k != keys[0] for k in keys):
-        diff = sorted(str(k) for k in set.union(*keys) - set.intersection(*keys))
+    shapes = [{k: p.get(k).shape[1:] for k in p.keys(True, True)} for p in parts]
+    if any(s != shapes[0] for s in shapes):
+        diff = sorted(str(k) for k in set.union(*map(set, shapes))
+                      if len({str(s.get(k)) for s in shapes}) > 1)
         raise DatasetError(f"datasets {[str(p) for p in paths]} do not share keys (differ in {diff}): "
-                           "collect them with the same cameras and image size, or encode them first.")
+                           "collect them with the same cameras and image size, or select shared entries with keys=[...].")
     offset = 0
     shifted = []
     for part in parts:

@@ -15,7 +15,8 @@ import json
 import os
 import pathlib
 import tempfile
-from typing import Any
+from collections.abc import Callable
+from typing import IO, Any
 
 import torch
 
@@ -27,19 +28,29 @@ class DatasetError(ValueError):
     """A directory is not a readable rpt_torchrl dataset; the message says why and what to do."""
 
 
-def write_json_atomic(path: pathlib.Path, payload: dict) -> None:
-    """Writes JSON to a temporary file in the same directory, fsyncs it, then renames."""
+def write_atomic(path: str | os.PathLike, write: Callable[[IO], None], *, binary: bool = False) -> pathlib.Path:
+    """Calls ``write(file)`` on a temporary file in ``path``'s directory, fsyncs it, then renames.
+
+    A crash leaves either the old file or the new one, never a truncated one.
+    """
     path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1, sort_keys=True)
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    return path
+
+
+def write_json_atomic(path: pathlib.Path, payload: dict) -> None:
+    """Writes JSON atomically (see :func:`write_atomic`)."""
+    write_atomic(path, lambda f: json.dump(payload, f, indent=1, sort_keys=True))
 
 
 def statistics(tensor: torch.Tensor) -> dict[str, list[float]]:

@@ -5,11 +5,12 @@ from __future__ import annotations
 import os
 import pathlib
 import random
-import tempfile
 from typing import Any
 
 import numpy as np
 import torch
+
+from rpt_torchrl.data.format import write_atomic
 
 CHECKPOINT_FORMAT = "rpt_torchrl.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -21,23 +22,8 @@ class CheckpointError(ValueError):
 
 
 def save_atomic(payload: Any, path: str | os.PathLike) -> pathlib.Path:
-    """``torch.save`` to a temporary file in the same directory, fsync, then rename over ``path``.
-
-    A crash leaves either the old file or the new one, never a truncated checkpoint.
-    """
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    """``torch.save`` atomically: a crash leaves the old checkpoint or the new one, never a truncated one."""
+    return write_atomic(path, lambda f: torch.save(payload, f), binary=True)
 
 
 def load_checkpoint(path: str | os.PathLike, *, kind: str | None = None) -> dict[str, Any]:

@@ -150,13 +150,9 @@ def finetune(
         return {"bc_loss": total / count}
 
     def plot(history: dict[str, Any], run: pathlib.Path) -> None:
-        from rpt_torchrl.viz import plot_curves
+        from rpt_torchrl.viz import plot_curves, smoothed
 
-        train = history["train"]
-        every = max(1, len(train) // 200)
-        pts = [(train[i][0], sum(v for _, v in train[i:i + every]) / len(train[i:i + every]))
-               for i in range(0, len(train), every)]
-        series = {"train (BC loss)": ([s for s, _ in pts], [v for _, v in pts])}
+        series = {"train (BC loss)": smoothed(history["train"])}
         if history["val"]:
             series["validation (BC loss)"] = ([v["step"] for v in history["val"]], [v["bc_loss"] for v in history["val"]])
         plot_curves(series, run / "curves.png", title=f"fine-tuning ({origin['init']}, trainable={trainable})")

@@ -40,12 +40,14 @@ def load_encoded(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> tupl
     Raises:
         DatasetError: if a dataset has no latents, or the datasets were encoded by different encoders.
     """
-    dataset = load_dataset(paths)
+    single = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    for path in single:
+        if LATENT_KEY not in load_dataset(path).storage[:].keys(True, True):
+            raise DatasetError(f"{path} holds no {LATENT_KEY} entry: encode it first with "
+                               "`rpt-torchrl encode --data DIR --encoder ENCODER --out DIR_ENCODED`.")
+    dataset = load_dataset(paths, keys=[LATENT_KEY, STATE_KEY, ACTION_KEY, EPISODE_KEY])
     metas = dataset.metadata.get("sources", [dataset.metadata])
     data = dataset.storage[:]
-    if LATENT_KEY not in data.keys(True, True):
-        raise DatasetError(f"{paths} holds no {LATENT_KEY} entry: encode it first with "
-                           "`rpt-torchrl encode --data DIR --encoder ENCODER --out DIR_ENCODED`.")
     encoders = [m.get("encoder") for m in metas]
     if any(e != encoders[0] for e in encoders):
         raise DatasetError(f"datasets {paths} were encoded by different encoders: encode them all with one encoder.")
@@ -109,13 +111,9 @@ def masked_validation(loss: MaskedPredictionLoss, windows: TensorDictBase, *, ba
 
 
 def plot_pretrain(history: dict[str, Any], out: pathlib.Path) -> None:
-    from rpt_torchrl.viz import plot_curves
+    from rpt_torchrl.viz import plot_curves, smoothed
 
-    train = history["train"]
-    every = max(1, len(train) // 200)
-    smoothed = [(train[i][0], sum(v for _, v in train[i:i + every]) / len(train[i:i + every]))
-                for i in range(0, len(train), every)]
-    series = {"train (masked loss)": ([s for s, _ in smoothed], [v for _, v in smoothed])}
+    series = {"train (masked loss)": smoothed(history["train"])}
     hlines = {}
     if history["val"]:
         series["validation (masked loss)"] = ([v["step"] for v in history["val"]], [v["masked_loss"] for v in history["val"]])

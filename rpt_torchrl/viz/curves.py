@@ -8,6 +8,22 @@ import tempfile
 from collections.abc import Mapping, Sequence
 
 
+def smoothed(points: Sequence[Sequence[float]], *, max_points: int = 200) -> tuple[list[float], list[float]]:
+    """``[(step, value), ...]`` averaged over consecutive bins down to at most ``max_points`` points.
+
+    Examples:
+        >>> smoothed([(0, 1.0), (1, 3.0), (2, 5.0), (3, 7.0)], max_points=2)
+        ([0, 2], [2.0, 6.0])
+    """
+    every = max(1, -(-len(points) // max_points))
+    xs, ys = [], []
+    for i in range(0, len(points), every):
+        part = points[i:i + every]
+        xs.append(part[0][0])
+        ys.append(sum(v for _, v in part) / len(part))
+    return xs, ys
+
+
 def plot_curves(
     series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
     path: str | os.PathLike,

@@ -1,0 +1,233 @@
+"""``rpt-torchrl pipeline``: the whole method, stage by stage, resumable, with a report.
+
+collect (pre-training tasks + the target task's demonstrations) → in-domain MAE encoder (or an
+MVP checkpoint) → encode → masked pre-training → fine-tune RPT and the scratch baseline on the
+same demonstrations → evaluate both on unseen layouts → ``report.md`` / ``report.json`` + plots.
+Every stage is skipped when its output exists with the same settings, so an interrupted run
+continues where it stopped; other settings in the same ``--out`` are refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pathlib
+import time
+from collections.abc import Callable
+from typing import Any
+
+from rpt_torchrl.data.format import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """The sizes of one pipeline run.
+
+    Attributes:
+        name: ``tiny`` (a wiring check in minutes, too small to learn), ``small`` (this CPU in
+            under an hour, learns), ``full`` (the GPU / long-run configuration).
+        episodes: episodes collected per pre-training task (the target task's dataset also
+            provides the demonstrations).
+        demos: fine-tuning demonstrations of the target task (the first ``demos`` episodes).
+        image_size: camera resolution (and encoder input).
+        mae: :class:`~rpt_torchrl.vision.MAEConfig` fields.
+        model: :class:`~rpt_torchrl.models.RPTConfig` fields.
+        pretrain_epochs, finetune_epochs, batch_size: training lengths.
+        eval_episodes: evaluation episodes per policy.
+        workers: collection and evaluation processes.
+    """
+
+    name: str
+    episodes: int
+    demos: int
+    image_size: int
+    mae: dict
+    model: dict
+    pretrain_epochs: int
+    finetune_epochs: int
+    batch_size: int
+    eval_episodes: int
+    workers: int = 2
+
+
+PRESETS = {
+    "tiny": Preset("tiny", episodes=6, demos=5, image_size=32,
+                   mae=dict(image_size=32, patch_size=8, depth=2, steps=60, batch_size=32, decoder_depth=1),
+                   model=dict(hidden_dim=64, num_heads=4, num_blocks=2, context_length=4, chunk_size=8),
+                   pretrain_epochs=3, finetune_epochs=6, batch_size=32, eval_episodes=6),
+    "small": Preset("small", episodes=120, demos=100, image_size=64,
+                    mae=dict(image_size=64, patch_size=8, depth=6, steps=2000, batch_size=64),
+                    model=dict(context_length=16), pretrain_epochs=20, finetune_epochs=20, batch_size=64,
+                    eval_episodes=50),
+    "full": Preset("full", episodes=2000, demos=500, image_size=128,
+                   mae=dict(arch="vit_small", image_size=128, patch_size=16, depth=None, steps=50_000, batch_size=256),
+                   model=dict(context_length=16), pretrain_epochs=300, finetune_epochs=300, batch_size=1024,
+                   eval_episodes=200, workers=8),
+}
+PRETRAIN_TASKS = ("pick", "bin_pick")
+TASK_SEEDS = {"pick": 0, "bin_pick": 100_000, "stack": 200_000, "destack": 300_000}
+"""Collection seeds per task: layouts never repeat across tasks, nor in evaluation (1 000 000+)."""
+
+
+def _stage_guard(path: pathlib.Path, settings: dict[str, Any]) -> bool:
+    """True if ``path`` records these settings (skip the stage); raises if it records others."""
+    if not path.exists():
+        return False
+    recorded = json.loads(path.read_text())
+    if recorded != settings:
+        differ = sorted(k for k in set(recorded) | set(settings) if recorded.get(k) != settings.get(k))
+        raise ValueError(f"{path.parent} was made with other settings ({differ} differ): use another --out.")
+    return True
+
+
+def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "pick", encoder: str | None = None,
+                 seed: int = 0, progress: bool = True, echo: Callable[[str], None] = log.info) -> dict[str, Any]:
+    """Runs (or resumes) the pipeline into ``out``; returns the report (also ``out/report.json``).
+
+    Keyword Args:
+        preset: ``tiny``, ``small`` or ``full`` (:data:`PRESETS`).
+        task: the fine-tuning and evaluation task.
+        encoder: ``mvp:PATH`` to use an MVP checkpoint instead of training an MAE encoder.
+        seed: training seed (collection and evaluation seeds are fixed per task).
+        echo: called with one line per stage.
+    """
+    from rpt_torchrl.data import CollectConfig, collect
+    from rpt_torchrl.evaluate import EVAL_SEED, evaluate
+    from rpt_torchrl.models import RPTConfig
+    from rpt_torchrl.train import TrainConfig, pretrain
+    from rpt_torchrl.train.finetune import finetune
+    from rpt_torchrl.vision import MAEConfig, encode_dataset, pretrain_mae
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}.")
+    p = PRESETS[preset]
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, dict[str, Any]] = {}
+    timings_file = out / "timings.json"
+    earlier = json.loads(timings_file.read_text()) if timings_file.exists() else {}
+
+    def stage(name: str, fn: Callable[[], Any], skip: bool = False) -> Any:
+        start = time.perf_counter()
+        result = None if skip else fn()
+        seconds = round(time.perf_counter() - start, 1)
+        # A skipped stage keeps the time it took when it ran.
+        timings[name] = {**earlier.get(name, {"seconds": seconds}), "skipped": True} if skip else \
+            {"seconds": seconds, "skipped": False}
+        write_json_atomic(timings_file, {**earlier, **timings})
+        echo(f"{name}: {'already done' if skip else 'done'} ({seconds:.0f} s)")
+        return result
+
+    tasks = list(dict.fromkeys([*PRETRAIN_TASKS, task]))
+    episodes = {t: max(p.episodes, p.demos + max(2, p.demos // 10)) if t == task else p.episodes for t in tasks}
+    for t in tasks:
+        config = CollectConfig(t, episodes[t], workers=p.workers, image_size=p.image_size, seed=TASK_SEEDS[t])
+        dest = out / "data" / t
+        done = (dest / "meta.json").exists() and json.loads((dest / "meta.json").read_text())["num_episodes"] >= episodes[t]
+        stage(f"collect {t}", lambda c=config, d=dest: collect(c, d, command=f"rpt-torchrl pipeline --out {out}",
+                                                               progress=progress), skip=done)
+
+    if encoder is None:
+        mae = MAEConfig(**{**p.mae, "seed": seed})
+        settings = {"mae": dataclasses.asdict(mae), "data": [str(out / "data" / t) for t in PRETRAIN_TASKS]}
+        spec = str(out / "vision" / "encoder.pt")
+        guard = out / "vision" / "stage.json"
+        if not _stage_guard(guard, settings):
+            stage("vision (MAE)", lambda: pretrain_mae([out / "data" / t for t in PRETRAIN_TASKS], spec, mae,
+                                                      progress=progress))
+            write_json_atomic(guard, settings)
+        else:
+            stage("vision (MAE)", lambda: None, skip=True)
+    else:
+        spec = encoder
+    for t in tasks:
+        stage(f"encode {t}", lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress))
+
+    model = RPTConfig(**p.model)
+    train = TrainConfig(epochs=p.pretrain_epochs, batch_size=p.batch_size, warmup_epochs=p.pretrain_epochs / 6,
+                        seed=seed)
+    pre = stage("pretrain", lambda: pretrain([out / "encoded" / t for t in PRETRAIN_TASKS], out / "pretrain",
+                                             model_config=model, train_config=train, resume=True, progress=progress))
+    ft_train = dataclasses.replace(train, epochs=p.finetune_epochs, warmup_epochs=p.finetune_epochs / 6)
+    finetuned = {}
+    for name, init in (("rpt", out / "pretrain"), ("scratch", "scratch")):
+        finetuned[name] = stage(f"finetune {name}", lambda init=init, name=name: finetune(
+            out / "encoded" / task, out / f"finetune_{name}", init=init, episodes=p.demos,
+            model_config=model if init == "scratch" else None, train_config=ft_train, resume=True,
+            progress=progress))
+
+    results = {}
+    for name in ("rpt", "scratch"):
+        dest = out / f"eval_{name}"
+        settings = {"episodes": p.eval_episodes, "seed": EVAL_SEED, "task": task}
+        cached = dest / "results.json"
+        if cached.exists() and all(json.loads(cached.read_text()).get(k) == v for k, v in settings.items()) \
+                and (out / f"finetune_{name}" / "summary.json").stat().st_mtime < cached.stat().st_mtime:
+            results[name] = stage(f"evaluate {name}", lambda: None, skip=True) or json.loads(cached.read_text())
+        else:
+            results[name] = stage(f"evaluate {name}", lambda name=name, dest=dest: evaluate(
+                out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest,
+                workers=p.workers, video=2, progress=progress))
+
+    report = {
+        "preset": preset, "task": task, "demos": p.demos, "pretrain_tasks": list(PRETRAIN_TASKS),
+        "pretrain_episodes": {t: episodes[t] for t in PRETRAIN_TASKS}, "encoder": spec,
+        "success_rate": {n: {"rate": r["success_rate"], "ci95": r["ci95"], "successes": r["successes"],
+                             "episodes": r["episodes"]} for n, r in results.items()},
+        "eval_seeds": results["rpt"]["seeds"], "train_seed": seed,
+        "pretrain": _summary(out / "pretrain"), "finetune": {n: _summary(out / f"finetune_{n}") for n in finetuned},
+        "timings": timings, "preset_settings": dataclasses.asdict(p),
+    }
+    _plot_success(report, out / "success.png")
+    write_json_atomic(out / "report.json", report)
+    (out / "report.md").write_text(_markdown(report))
+    return report
+
+
+def _summary(run: pathlib.Path) -> dict[str, Any]:
+    path = run / "summary.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _plot_success(report: dict[str, Any], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(report["success_rate"])
+    rates = [report["success_rate"][n]["rate"] for n in names]
+    low = [r - report["success_rate"][n]["ci95"][0] for n, r in zip(names, rates)]
+    high = [report["success_rate"][n]["ci95"][1] - r for n, r in zip(names, rates)]
+    fig, ax = plt.subplots(figsize=(4, 3.5), dpi=100)
+    ax.bar(names, rates, yerr=[low, high], capsize=6, color=["tab:blue", "tab:gray"])
+    ax.set_ylim(0, 1)
+    ax.set_ylabel(f"success rate ({report['task']}, 95% CI)")
+    ax.set_title(f"{report['demos']} demos, preset {report['preset']}")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _markdown(report: dict[str, Any]) -> str:
+    lines = [f"# RPT pipeline report — preset `{report['preset']}`, task `{report['task']}`", "",
+             "| policy | success | rate | 95% CI |", "| --- | --- | --- | --- |"]
+    for name, r in report["success_rate"].items():
+        lines.append(f"| {name} | {r['successes']}/{r['episodes']} | {r['rate']:.1%} | "
+                     f"{r['ci95'][0]:.1%}–{r['ci95'][1]:.1%} |")
+    val = (report["pretrain"].get("validation") or {})
+    lines += ["", f"- fine-tuning demos: {report['demos']} (first episodes of the `{report['task']}` dataset); "
+              f"evaluation seeds {report['eval_seeds'][0]}..{report['eval_seeds'][1]} (unseen layouts)",
+              f"- pre-training data: {report['pretrain_episodes']} episodes"]
+    if val:
+        lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
+                     "predicting the mean")
+    lines += ["", "| stage | seconds | skipped on this run |", "| --- | --- | --- |"]
+    lines += [f"| {k} | {v['seconds']:.0f} | {'yes' if v['skipped'] else ''} |" for k, v in report["timings"].items()]
+    if report["preset"] == "tiny":
+        lines += ["", "`tiny` checks the wiring end to end; it is far too small to learn the task."]
+    lines += ["", "Plots: `success.png`, `pretrain/curves.png`, `finetune_*/curves.png`; videos in `eval_*/`."]
+    return "\n".join(lines) + "\n"
