@@ -20,7 +20,6 @@ import shutil
 import tempfile
 from typing import Any
 
-import torch
 from tensordict import TensorDict
 
 from rpt_torchrl.data.format import META_FILE, DatasetError, read_meta, statistics, write_json_atomic
