@@ -36,6 +36,7 @@ def write_synthetic_encoded_dataset(path: pathlib.Path, *, episodes: int = 12, l
         "observation": {"state": state.reshape(n, 8), "latent": latent.reshape(n, cameras, latent_dim)},
         "action": action.reshape(n, 8),
         "episode": torch.arange(episodes).repeat_interleave(length),
+        "next": {"reward": torch.cos(action.reshape(n, 8).mean(-1, keepdim=True))},
     }, [n])
     path.mkdir(parents=True, exist_ok=True)
     data.memmap(path / "data-0")

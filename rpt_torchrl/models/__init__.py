@@ -1,6 +1,7 @@
 """The sensorimotor Transformer of RPT: config, tokenizer, masks, trunk, masked model, chunk actor."""
 
-from rpt_torchrl.models.actor import ActionChunkActor, StandardizedSquaredError
+from rpt_torchrl.models.actor import ActionChunkActor, StandardizedSquaredError, current_action_token
+from rpt_torchrl.models.features import FEATURES_KEY, SensorimotorFeatures
 
 from rpt_torchrl.models.config import MASKING_STRATEGIES, RPTConfig, parse_overrides
 from rpt_torchrl.models.masking import MASK_SAMPLERS, causal_mask, modality_mask, timestep_mask, token_mask
@@ -17,7 +18,7 @@ from rpt_torchrl.models.tokenizer import SensorimotorTokenizer
 from rpt_torchrl.models.transformer import Block, Trunk
 
 __all__ = [
-    "ActionChunkActor", "StandardizedSquaredError", "set_trainable", "parse_trainable",
+    "ActionChunkActor", "StandardizedSquaredError", "current_action_token", "FEATURES_KEY", "SensorimotorFeatures", "set_trainable", "parse_trainable",
     "MASKING_STRATEGIES", "MASK_SAMPLERS", "MASK_KEY", "PREDICTION_KEY", "TARGET_KEY",
     "RPTConfig", "parse_overrides", "Standardizer", "SensorimotorTokenizer", "Block", "Trunk",
     "SensorimotorTransformer", "MaskedSensorimotorModel",

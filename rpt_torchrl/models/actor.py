@@ -20,6 +20,20 @@ from rpt_torchrl.models.freeze import Trainable, set_trainable
 from rpt_torchrl.models.sensorimotor import SensorimotorTransformer
 
 
+def current_action_token(net: SensorimotorTransformer, latent: torch.Tensor, state: torch.Tensor,
+                         action: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """The trunk's output ``[B, D]`` at the current step's action, which is masked: what to do next.
+
+    RPT's fine-tuning reads this token; it is also the sensorimotor feature other agents use
+    (:class:`~rpt_torchrl.models.SensorimotorFeatures`).
+    """
+    batch, steps = state.shape[:2]
+    mask = torch.zeros(batch, steps, net.config.num_modalities, dtype=torch.bool, device=state.device)
+    mask[:, -1, -1] = True  # the current action: to be predicted, never seen
+    out, _ = net.hidden(latent, state, action, mask, valid)
+    return out[:, -1, -1]
+
+
 class ActionChunkActor(TensorDictModuleBase):
     """Predicts the next ``chunk_size`` actions from a context window, as in RPT's fine-tuning.
 
@@ -91,11 +105,8 @@ class ActionChunkActor(TensorDictModuleBase):
     def predict(self, latent: torch.Tensor, state: torch.Tensor, action: torch.Tensor,
                 valid: torch.Tensor | None = None) -> torch.Tensor:
         """Standardized chunk ``[B, chunk, action_dim]`` from a context ``[B, T, …]``."""
-        batch, steps = state.shape[:2]
-        mask = torch.zeros(batch, steps, self.config.num_modalities, dtype=torch.bool, device=state.device)
-        mask[:, -1, -1] = True  # the current action: to be predicted
-        out, _ = self.net.hidden(latent, state, action, mask, valid)
-        return self.head(out[:, -1, -1]).view(batch, self.chunk_size, self.config.action_dim)
+        token = current_action_token(self.net, latent, state, action, valid)
+        return self.head(token).view(state.shape[0], self.chunk_size, self.config.action_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         latent, state, action = (tensordict.get(k) for k in self.in_keys)

@@ -34,8 +34,11 @@ VALIDATION_MASK_SEED = 1234
 """Validation masks are drawn from this seed every time, so epochs compare on the same masks."""
 
 
-def load_encoded(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[TensorDictBase, dict[str, Any]]:
+def load_encoded(paths: str | os.PathLike | Sequence[str | os.PathLike], *,
+                 extra_keys: Sequence = ()) -> tuple[TensorDictBase, dict[str, Any]]:
     """Latents, states, actions and episode ids of encoded datasets (in memory), and their metadata.
+
+    ``extra_keys`` adds entries (e.g. ``("next", "reward")`` for offline RL).
 
     Raises:
         DatasetError: if a dataset has no latents, or the datasets were encoded by different encoders.
@@ -45,13 +48,13 @@ def load_encoded(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> tupl
         if LATENT_KEY not in load_dataset(path).storage[:].keys(True, True):
             raise DatasetError(f"{path} holds no {LATENT_KEY} entry: encode it first with "
                                "`rpt-torchrl encode --data DIR --encoder ENCODER --out DIR_ENCODED`.")
-    dataset = load_dataset(paths, keys=[LATENT_KEY, STATE_KEY, ACTION_KEY, EPISODE_KEY])
+    dataset = load_dataset(paths, keys=[LATENT_KEY, STATE_KEY, ACTION_KEY, EPISODE_KEY, *extra_keys])
     metas = dataset.metadata.get("sources", [dataset.metadata])
     data = dataset.storage[:]
     encoders = [m.get("encoder") for m in metas]
     if any(e != encoders[0] for e in encoders):
         raise DatasetError(f"datasets {paths} were encoded by different encoders: encode them all with one encoder.")
-    data = data.select(LATENT_KEY, STATE_KEY, ACTION_KEY, EPISODE_KEY).to_tensordict()
+    data = data.to_tensordict()
     info = {"paths": [str(pathlib.Path(p).resolve()) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)],
             "tasks": [m.get("task") for m in metas], "encoder": encoders[0],
             "num_episodes": int(torch.unique(data.get(EPISODE_KEY)).numel()), "num_steps": data.shape[0]}
