@@ -165,7 +165,7 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
         settings = {"episodes": p.eval_episodes, "seed": EVAL_SEED, "task": task}
         cached = dest / "results.json"
         if cached.exists() and all(json.loads(cached.read_text()).get(k) == v for k, v in settings.items()) \
-                and (out / f"finetune_{name}" / "summary.json").stat().st_mtime < cached.stat().st_mtime:
+                and (out / f"finetune_{name}" / "checkpoint.pt").stat().st_mtime < cached.stat().st_mtime:
             results[name] = stage(f"evaluate {name}", lambda: None, skip=True) or json.loads(cached.read_text())
         else:
             results[name] = stage(f"evaluate {name}", lambda name=name, dest=dest: evaluate(

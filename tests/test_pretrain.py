@@ -82,6 +82,13 @@ class TestPretrain:
                      train_config=tiny_train(), progress=False)
 
 
+    def test_bf16_autocast_trains(self, synthetic_encoded, tmp_path):
+        summary = pretrain(synthetic_encoded, tmp_path / "bf16", model_config=TINY,
+                           train_config=tiny_train(epochs=1, bf16=True), progress=False)
+        assert summary["finished"] and 0 < summary["final_train_loss"] < 10
+        assert summary["validation"]["masked_loss"] == summary["validation"]["masked_loss"]  # not NaN
+
+
 class TestTrainConfig:
     @pytest.mark.parametrize("bad, field", [(dict(epochs=0), "epochs"), (dict(warmup_epochs=5, epochs=2), "warmup"),
                                             (dict(val_fraction=1.0), "val_fraction"), (dict(logger="mlflow"), "logger")])

@@ -285,6 +285,7 @@ def fit(
         "final_train_loss": history["train"][-1][1] if history["train"] else None,
         "validation": history["val"][-1] if history["val"] else None,
     }
-    if dist_info.is_main and summary["finished"]:
+    # Written when the run finishes; a later call on a finished run leaves it (and its time) alone.
+    if dist_info.is_main and summary["finished"] and (steps_this_call or not (out / "summary.json").exists()):
         write_json_atomic(out / "summary.json", summary)
     return summary
