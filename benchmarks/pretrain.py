@@ -18,13 +18,15 @@ from rpt_torchrl.models import MaskedSensorimotorModel, RPTConfig
 from rpt_torchrl.objectives import MaskedPredictionLoss
 
 
-def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
+def matmul_peak(dtype: torch.dtype, n: int = 1024, seconds: float = 2.0) -> float:
+    """FLOP/s of square matmuls in ``dtype``, repeated for about ``seconds``."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
-    start = time.perf_counter()
-    for _ in range(repeats):
+    start, count = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
         a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - start)
+        count += 1
+    return 2 * n**3 * count / (time.perf_counter() - start)
 
 
 def model_flops_per_step(cfg: RPTConfig, batch: int, steps: int) -> float:
@@ -56,8 +58,7 @@ def bench(cfg: RPTConfig, batch: int, steps: int, n: int, bf16: bool, compile_mo
         total.backward()
         opt.step()
 
-    for _ in range(3):
-        step()
+    step()  # warm-up
     start = time.perf_counter()
     for _ in range(n):
         step()
@@ -69,7 +70,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64, help="windows per step")
     parser.add_argument("--context", type=int, default=16)
     parser.add_argument("--latent-dim", type=int, default=192, help="vit_tiny latents; 384 for ViT-S")
-    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     args = parser.parse_args()
     cfg = RPTConfig(latent_dim=args.latent_dim, context_length=args.context)
