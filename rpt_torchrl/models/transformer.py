@@ -39,13 +39,13 @@ class MLP(nn.Module):
 
 
 class Block(nn.Module):
-    """``x + attn(norm1(x))`` then ``x + mlp(norm2(x))``."""
+    """``x + attn(norm1(x))`` then ``x + mlp(norm2(x))`` (timm names; ``eps=1e-6`` for ViT/MAE checkpoints)."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, *, dropout: float = 0.0) -> None:
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, *, dropout: float = 0.0, eps: float = 1e-5) -> None:
         super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
+        self.norm1 = nn.LayerNorm(dim, eps=eps)
         self.attn = Attention(dim, num_heads, dropout=dropout)
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim, eps=eps)
         self.mlp = MLP(dim, int(dim * mlp_ratio), dropout=dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:

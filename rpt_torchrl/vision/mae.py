@@ -23,7 +23,8 @@ from torch import nn
 
 from rpt_torchrl.keys import image_key
 from rpt_torchrl.vision.checkpoint import IMAGENET_MEAN, IMAGENET_STD, save_encoder
-from rpt_torchrl.vision.vit import Block, ViTEncoder, init_weights, sincos_pos_embed
+from rpt_torchrl.models.transformer import Block
+from rpt_torchrl.vision.vit import ViTEncoder, init_weights, sincos_pos_embed
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ class MAE(nn.Module):
             sincos_pos_embed(decoder_dim, arch.grid_size).unsqueeze(0), requires_grad=False
         )  # [1, 1 + N, Dd], fixed
         self.decoder_blocks = nn.ModuleList(
-            [Block(decoder_dim, decoder_heads, arch.mlp_ratio) for _ in range(decoder_depth)]
+            [Block(decoder_dim, decoder_heads, arch.mlp_ratio, eps=1e-6) for _ in range(decoder_depth)]
         )
         self.decoder_norm = nn.LayerNorm(decoder_dim, eps=1e-6)
         self.decoder_pred = nn.Linear(decoder_dim, arch.patch_size**2 * 3)
