@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 from rpt_torchrl.envs import HOME_QPOS, TASKS, make_env
 from rpt_torchrl.envs.robot import JOINT_VELOCITY_LIMITS
-from rpt_torchrl.envs.tasks.base import CUBE_HALF_SIZE
+from rpt_torchrl.envs.tasks.base import BLUE, CUBE_COLOURS, CUBE_HALF_SIZE, RED
 from rpt_torchrl.expert import FrankaKinematics, top_down_rotation
 from rpt_torchrl.keys import CAMERAS, image_key
 
@@ -215,3 +215,26 @@ class TestSuccess:
         env = make_env(task, from_pixels=False, seed=5)
         td = env.reset()
         assert not td["success"].item()
+
+
+class TestRoleColours:
+    """Which cube to pick or put on top is visible: the policy sees no privileged target."""
+
+    @pytest.mark.parametrize("task,roles", [("pick", None), ("stack", {0: RED, 1: BLUE}),
+                                            ("destack", {0: RED, 1: BLUE})])
+    def test_roles_keep_their_colour_and_others_vary(self, task, roles):
+        env = make_env(task, from_pixels=False, seed=0)
+        base = env.base_env._env
+        distractors = set()
+        for _ in range(8):
+            env.reset()
+            physics = base.physics
+            rgb = np.array(physics.bind([o.geom for o in base.task.objects]).rgba)[:, :3]
+            expected = roles or {base.task.target_index(physics): RED}
+            for index, colour in expected.items():
+                np.testing.assert_allclose(rgb[index], CUBE_COLOURS[colour], atol=1e-6)
+            others = [tuple(np.round(c, 3)) for i, c in enumerate(rgb) if i not in expected]
+            assert all(not np.allclose(c, CUBE_COLOURS[r]) for c in others for r in expected.values())
+            distractors.update(others)
+        if task == "pick":
+            assert len(distractors) > 2  # distractor colours are drawn, not fixed

@@ -30,6 +30,8 @@ CUBE_HALF_SIZE = 0.025
 STILL_SPEED = 0.01
 """An object moving slower than this (m/s) counts as still."""
 
+RED, BLUE = 0, 2
+"""Rows of :data:`CUBE_COLOURS` given to objects with a role (the target is always red)."""
 CUBE_COLOURS = np.array(
     [
         [0.85, 0.15, 0.15], [0.15, 0.65, 0.2], [0.15, 0.3, 0.85], [0.9, 0.75, 0.1],
@@ -199,10 +201,9 @@ class FrankaTask(composer.Task, abc.ABC):
         self._robot.set_configuration(physics, arm_q, GRIPPER_OPEN)
         self._applied_target = np.concatenate([arm_q, [GRIPPER_OPEN]])
         self._step_start_target = self._applied_target.copy()
-        colours = CUBE_COLOURS[random_state.permutation(len(CUBE_COLOURS))]
-        for obj, rgb in zip(self._objects, colours):
-            physics.bind(obj.geom).rgba = (*rgb, 1.0)
         self._place_objects(physics, random_state)
+        for obj, rgb in zip(self._objects, self._colours(physics, random_state)):
+            physics.bind(obj.geom).rgba = (*rgb, 1.0)
         self._state_cache = None
         self._success_streak = 0
         self._initial_object_pos = self.scene_state(physics).object_pos.copy()
@@ -210,6 +211,22 @@ class FrankaTask(composer.Task, abc.ABC):
     @abc.abstractmethod
     def _place_objects(self, physics, random_state) -> None:
         """Puts the objects at a random initial layout."""
+
+    def role_colours(self, physics) -> dict[int, int]:
+        """Object index → :data:`CUBE_COLOURS` row for the objects whose role the policy must see.
+
+        The policy sees only images and proprioception, so an object with a role (the cube to
+        pick, the cube to put on top) always has the same colour; the others draw theirs at
+        random from the remaining colours. Default: no roles, every colour random.
+        """
+        return {}
+
+    def _colours(self, physics, random_state) -> np.ndarray:
+        """[N, 3] rgb per object: role colours fixed, the rest a random draw of the others."""
+        roles = self.role_colours(physics)
+        free = [c for c in random_state.permutation(len(CUBE_COLOURS)) if c not in roles.values()]
+        rows = [roles[i] if i in roles else free.pop() for i in range(len(self._objects))]
+        return CUBE_COLOURS[rows]
 
     # ------------------------------------------------------------------ scene reading
     def scene_state(self, physics, *, refresh: bool = False) -> SceneState:

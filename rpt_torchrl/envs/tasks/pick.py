@@ -1,4 +1,4 @@
-"""Pick: grasp and lift one of K cubes; the target is named in the privileged observation."""
+"""Pick: grasp and lift the red cube among K cubes (the others are distractors of other colours)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from rpt_torchrl.envs.tasks.base import (
     CUBE_HALF_SIZE,
     TABLE_X_RANGE,
     TABLE_Y_RANGE,
+    RED,
     FrankaTask,
 )
 
@@ -47,7 +48,7 @@ def cubes(n: int) -> list[Prop]:
 
 
 class Pick(FrankaTask):
-    """Grasp the target cube (one of ``num_cubes``) and lift it by 5 cm."""
+    """Grasp the red cube (one of ``num_cubes``, at a random index) and lift it by 5 cm."""
 
     def __init__(self, *, num_cubes: int = 3, **kwargs) -> None:
         if num_cubes < 2:
@@ -62,6 +63,9 @@ class Pick(FrankaTask):
 
     def target_index(self, physics) -> int:
         return self._target
+
+    def role_colours(self, physics) -> dict[int, int]:
+        return {self._target: RED}
 
     def goal_position(self, physics) -> np.ndarray:
         return self._initial_object_pos[self._target] + np.array([0.0, 0.0, 2 * LIFT_HEIGHT])

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from rpt_torchrl.envs.tasks.base import (
+    BLUE,
     CUBE_HALF_SIZE,
+    RED,
     STILL_SPEED,
     TABLE_X_RANGE,
     TABLE_Y_RANGE,
@@ -28,7 +30,7 @@ def is_stacked(pos: np.ndarray, h: float = CUBE_HALF_SIZE) -> bool:
 
 
 class Stack(FrankaTask):
-    """Put cube 0 on top of cube 1 and let go."""
+    """Put the red cube (0) on top of the blue cube (1) and let go."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(cubes(2), **kwargs)
@@ -39,6 +41,9 @@ class Stack(FrankaTask):
 
     def target_index(self, physics) -> int:
         return TOP
+
+    def role_colours(self, physics) -> dict[int, int]:
+        return {TOP: RED, BASE: BLUE}
 
     def goal_position(self, physics) -> np.ndarray:
         base = self.scene_state(physics).object_pos[BASE]
@@ -54,7 +59,7 @@ class Stack(FrankaTask):
 
 
 class Destack(FrankaTask):
-    """Cube 0 starts on cube 1; put it on the table next to it and let go.
+    """The red cube (0) starts on the blue cube (1); put it on the table next to it and let go.
 
     The goal spot (privileged ``goal_pos``) is drawn at reset, on the table and at least
     10 cm from the base cube; success only asks for both cubes on the table, apart and still.
@@ -85,6 +90,9 @@ class Destack(FrankaTask):
 
     def target_index(self, physics) -> int:
         return TOP
+
+    def role_colours(self, physics) -> dict[int, int]:
+        return {TOP: RED, BASE: BLUE}
 
     def goal_position(self, physics) -> np.ndarray:
         return self._goal.copy()
