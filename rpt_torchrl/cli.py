@@ -47,7 +47,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         keep_failures=args.keep_failures,
         from_pixels=bool(args.cameras),
-        noise=ExpertNoise() if args.no_noise else DEFAULT_NOISE,
+        noise=ExpertNoise() if args.no_noise else DEFAULT_NOISE.scaled(args.noise_scale),
     )
     command = "rpt-torchrl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.record_command else None
     meta = collect(config, args.out, command=command, progress=not args.quiet)
@@ -199,6 +199,10 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from rpt_torchrl.evaluate import evaluate
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     result = evaluate(args.policy, task=args.task, episodes=args.episodes, seed=args.seed, out=args.out,
                       workers=args.workers, replan_interval=args.replan_interval,
                       temporal_ensemble=args.temporal_ensemble, video=args.video, encoder=args.encoder,
@@ -256,6 +260,7 @@ def _add_training_commands(sub) -> None:
                     help="query every step and ensemble overlapping chunks (ACT's m, e.g. 0.01)")
     ev.add_argument("--video", type=int, default=0, help="episodes to save as GIFs")
     ev.add_argument("--encoder", default=None, help="the encoder file, if it moved since encoding")
+    ev.add_argument("--threads", type=int, default=0, help="torch threads of the policy process (0: torch's default)")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
 
@@ -285,6 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--cameras", type=_cameras, default=("hand", "left", "right"),
                      help="comma-separated; an empty string records state only")
     col.add_argument("--no-noise", action="store_true", help="expert without diversity noise")
+    col.add_argument("--noise-scale", type=float, default=1.0,
+                     help="multiply the expert's pose noise (5 mm / 5 deg); 4 gives many failed grasps")
     col.add_argument("--quiet", action="store_true", help="no progress bar")
     col.set_defaults(func=_cmd_collect, record_command=True)
 
@@ -292,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "fine-tune RPT and scratch, evaluate, report")
     pipeline.add_argument("--out", default="runs/pipeline")
     pipeline.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                          help="tiny: wiring check in minutes; small: learns on a CPU in under an hour; full: GPU")
+                          help="tiny: wiring check in minutes; small: learns on 2 CPU cores in under 45 minutes; full: GPU")
     pipeline.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"],
                           help="fine-tuning and evaluation task")
     pipeline.add_argument("--encoder", default=None, help="mvp:PATH to use an MVP checkpoint instead of in-domain MAE")

@@ -28,7 +28,7 @@ class Preset:
 
     Attributes:
         name: ``tiny`` (a wiring check in minutes, too small to learn), ``small`` (this CPU in
-            under an hour, learns), ``full`` (the GPU / long-run configuration).
+            under 45 minutes on 2 cores, learns), ``full`` (the GPU / long-run configuration).
         episodes: episodes collected per pre-training task (the target task's dataset also
             provides the demonstrations).
         demos: fine-tuning demonstrations of the target task (the first ``demos`` episodes).
@@ -38,6 +38,8 @@ class Preset:
         pretrain_epochs, finetune_epochs, batch_size: training lengths.
         eval_episodes: evaluation episodes per policy.
         workers: collection and evaluation processes.
+        temporal_ensemble: evaluate with ACT's temporal ensembling (query every step, this
+            decay ``m``) instead of executing each 16-action chunk open loop; ``None``: open loop.
     """
 
     name: str
@@ -51,6 +53,7 @@ class Preset:
     batch_size: int
     eval_episodes: int
     workers: int = 2
+    temporal_ensemble: float | None = None
 
 
 PRESETS = {
@@ -60,8 +63,8 @@ PRESETS = {
                    pretrain_epochs=3, finetune_epochs=6, batch_size=32, eval_episodes=6),
     "small": Preset("small", episodes=120, demos=100, image_size=64,
                     mae=dict(image_size=64, patch_size=8, depth=6, steps=600, batch_size=64),
-                    model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=12, batch_size=64,
-                    eval_episodes=50),
+                    model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=16, batch_size=64,
+                    eval_episodes=50, temporal_ensemble=0.01),
     "full": Preset("full", episodes=2000, demos=500, image_size=128,
                    mae=dict(arch="vit_small", image_size=128, patch_size=16, depth=None, steps=50_000, batch_size=256),
                    model=dict(context_length=16), pretrain_epochs=300, finetune_epochs=300, batch_size=1024,
@@ -162,7 +165,8 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     results = {}
     for name in ("rpt", "scratch"):
         dest = out / f"eval_{name}"
-        settings = {"episodes": p.eval_episodes, "seed": EVAL_SEED, "task": task}
+        settings = {"episodes": p.eval_episodes, "seed": EVAL_SEED, "task": task,
+                    "temporal_ensemble": p.temporal_ensemble}
         cached = dest / "results.json"
         if cached.exists() and all(json.loads(cached.read_text()).get(k) == v for k, v in settings.items()) \
                 and (out / f"finetune_{name}" / "checkpoint.pt").stat().st_mtime < cached.stat().st_mtime:
@@ -170,7 +174,7 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
         else:
             results[name] = stage(f"evaluate {name}", lambda name=name, dest=dest: evaluate(
                 out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest,
-                workers=p.workers, video=2, progress=progress))
+                workers=p.workers, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
 
     report = {
         "preset": preset, "task": task, "demos": p.demos, "pretrain_tasks": list(PRETRAIN_TASKS),
@@ -179,12 +183,27 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
                              "episodes": r["episodes"]} for n, r in results.items()},
         "eval_seeds": results["rpt"]["seeds"], "train_seed": seed,
         "pretrain": _summary(out / "pretrain"), "finetune": {n: _summary(out / f"finetune_{n}") for n in finetuned},
-        "timings": timings, "preset_settings": dataclasses.asdict(p),
+        "timings": timings, "total_seconds": round(sum(t["seconds"] for t in timings.values()), 1),
+        "preset_settings": dataclasses.asdict(p), "machine": machine_description(),
+        "command": f"rpt-torchrl pipeline --preset {preset} --task {task} --out {out}"
+                   + (f" --encoder {encoder}" if encoder else "") + (f" --seed {seed}" if seed else ""),
     }
     _plot_success(report, out / "success.png")
     write_json_atomic(out / "report.json", report)
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+def machine_description() -> str:
+    """One line naming the machine a result was measured on (CPU count, accelerator, versions)."""
+    import os
+    import platform
+
+    import torch
+
+    accelerator = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, {accelerator}, "
+            f"Python {platform.python_version()}, torch {torch.__version__}")
 
 
 def _summary(run: pathlib.Path) -> dict[str, Any]:
@@ -214,6 +233,8 @@ def _plot_success(report: dict[str, Any], path: pathlib.Path) -> None:
 
 def _markdown(report: dict[str, Any]) -> str:
     lines = [f"# RPT pipeline report — preset `{report['preset']}`, task `{report['task']}`", "",
+             f"`{report['command']}` — {report['total_seconds'] / 60:.1f} minutes of stage time on "
+             f"{report['machine']}.", "",
              "| policy | success | rate | 95% CI |", "| --- | --- | --- | --- |"]
     for name, r in report["success_rate"].items():
         lines.append(f"| {name} | {r['successes']}/{r['episodes']} | {r['rate']:.1%} | "
@@ -221,7 +242,10 @@ def _markdown(report: dict[str, Any]) -> str:
     val = (report["pretrain"].get("validation") or {})
     lines += ["", f"- fine-tuning demos: {report['demos']} (first episodes of the `{report['task']}` dataset); "
               f"evaluation seeds {report['eval_seeds'][0]}..{report['eval_seeds'][1]} (unseen layouts)",
-              f"- pre-training data: {report['pretrain_episodes']} episodes"]
+              f"- pre-training data: {report['pretrain_episodes']} episodes",
+              "- execution: " + (f"temporal ensembling of every step's chunk (m = {te})"
+                                 if (te := report["preset_settings"].get("temporal_ensemble")) else
+                                 "each 16-action chunk open loop (the paper's)")]
     if val:
         lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
                      "predicting the mean")

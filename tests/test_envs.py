@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 from rpt_torchrl.envs import HOME_QPOS, TASKS, make_env
 from rpt_torchrl.envs.robot import JOINT_VELOCITY_LIMITS
-from rpt_torchrl.envs.tasks.base import BLUE, CUBE_COLOURS, CUBE_HALF_SIZE, RED
+from rpt_torchrl.envs.tasks.base import BLUE, CUBE_COLOURS, CUBE_HALF_SIZE, MIN_COLOUR_DISTANCE, RED
 from rpt_torchrl.expert import FrankaKinematics, top_down_rotation
 from rpt_torchrl.keys import CAMERAS, image_key
 
@@ -234,7 +234,8 @@ class TestRoleColours:
             for index, colour in expected.items():
                 np.testing.assert_allclose(rgb[index], CUBE_COLOURS[colour], atol=1e-6)
             others = [tuple(np.round(c, 3)) for i, c in enumerate(rgb) if i not in expected]
-            assert all(not np.allclose(c, CUBE_COLOURS[r]) for c in others for r in expected.values())
+            assert all(np.linalg.norm(np.array(c) - CUBE_COLOURS[r]) > MIN_COLOUR_DISTANCE
+                       for c in others for r in expected.values())
             distractors.update(others)
         if task == "pick":
             assert len(distractors) > 2  # distractor colours are drawn, not fixed

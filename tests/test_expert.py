@@ -52,3 +52,22 @@ def test_grasp_yaw_closes_across_the_narrow_side():
     q = np.array([np.cos(np.deg2rad(40)), 0, 0, np.sin(np.deg2rad(40))])
     yaw, _ = grasp_yaw(q, np.array([0.025] * 3))
     assert abs(yaw) <= np.pi / 4 + 1e-9
+
+
+def test_scaled_noise_breaks_grasps_and_collect_keeps_the_failures(tmp_path):
+    """``--noise-scale 4 --keep-failures``: the failures variant of the pre-training data."""
+    from rpt_torchrl.cli import main
+    from rpt_torchrl.data.format import read_meta
+    from rpt_torchrl.expert import DEFAULT_NOISE
+
+    scaled = DEFAULT_NOISE.scaled(4.0)
+    assert scaled.position == pytest.approx(4 * DEFAULT_NOISE.position) and scaled.timing == DEFAULT_NOISE.timing
+    with pytest.raises(ValueError, match="noise scale"):
+        DEFAULT_NOISE.scaled(-1.0)
+    out = tmp_path / "noisy"
+    assert main(["collect", "--task", "stack", "--episodes", "6", "--out", str(out), "--cameras", "",
+                 "--noise-scale", "4", "--keep-failures", "--quiet"]) == 0
+    meta = read_meta(out)
+    assert meta["num_episodes"] == 6 and meta["collection"]["keep_failures"]
+    assert meta["collection"]["noise"]["position"] == pytest.approx(0.02)
+    assert meta["success_rate"] < 1.0  # 2 cm / 20 deg breaks stacks (FRANKA_ENV.md)

@@ -1,16 +1,28 @@
 """The main job: ``rpt-torchrl pipeline --preset tiny`` end to end, and its resumption."""
 
 import json
+import os
+import pathlib
+import subprocess
+import sys
 
 import pytest
 
 from rpt_torchrl.cli import main
 
+EXPERIMENTS = pathlib.Path(__file__).parents[1] / "experiments"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline") / "pipe"
+    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+    return out
+
 
 @pytest.mark.slow
-def test_tiny_pipeline_runs_reports_and_resumes(tmp_path, capsys):
-    out = tmp_path / "pipe"
-    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
+    out = tiny_run
     report = json.loads((out / "report.json").read_text())
     assert set(report["success_rate"]) == {"rpt", "scratch"}
     for r in report["success_rate"].values():
@@ -28,3 +40,48 @@ def test_tiny_pipeline_runs_reports_and_resumes(tmp_path, capsys):
     assert all(again["timings"][s]["skipped"] for s in ("collect pick", "vision (MAE)", "evaluate rpt"))
     # the same --out with other settings is refused
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--seed", "1", "--quiet"]) == 2
+
+
+def _experiment(script: str, base: pathlib.Path, tmp: pathlib.Path, *args: str) -> dict:
+    work, results = tmp / "work", tmp / "results"
+    command = [sys.executable, str(EXPERIMENTS / script), "--base", str(base), "--work", str(work),
+               "--results", str(results), "--eval-episodes", "2", "--epochs", "2", *args]
+    done = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return {"work": work, "results": results, "stdout": done.stdout}
+
+
+@pytest.mark.slow
+def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
+    ran = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "4")
+    table = json.loads((ran["results"] / "pick" / "table.json").read_text())
+    assert [(r["init"], r["demos"]) for r in table["rows"]] == [("rpt", 2), ("scratch", 2), ("rpt", 4), ("scratch", 4)]
+    for row in table["rows"]:
+        assert row["episodes"] == 2 and row["train_episodes"] == row["demos"]
+        assert row["eval_seeds"][0] >= 1_000_000
+    # 2 demos get twice the epochs of 4: the same gradient steps per point, about
+    steps = {(r["init"], r["demos"]): r["finetune_steps"] for r in table["rows"]}
+    assert abs(steps["rpt", 2] - steps["rpt", 4]) <= 0.5 * steps["rpt", 4]
+    assert (ran["results"] / "pick" / "success.png").exists()
+    assert "rpt-torchrl evaluate" in (ran["results"] / "pick" / "table.md").read_text()
+    # a rerun finds every point done and trains nothing
+    again = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "4")
+    assert "rpt-torchrl finetune" not in again["stdout"]
+
+
+@pytest.mark.slow
+def test_pretrain_variant_and_finetune_mode_experiments_on_the_tiny_run(tiny_run, tmp_path):
+    ran = _experiment("pretrain_variants.py", tiny_run, tmp_path / "variants", "--study", "custom",
+                      "--variants", "masking=causal", "mask_ratio_range=0.4,0.9", "--demos", "3",
+                      "--pretrain-epochs", "1")
+    rows = json.loads((ran["results"] / "custom" / "table.json").read_text())["rows"]
+    assert [r["variant"] for r in rows] == ["masking=causal", "mask_ratio_range=0.4,0.9"]
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+
+    variant = ran["work"] / "custom" / "mask_ratio_range-0.4-0.9" / "pretrain" / "checkpoint.pt"
+    config = load_checkpoint(variant, kind="pretrain")["model_config"]
+    assert tuple(config["mask_ratio_range"]) == (0.4, 0.9) and config["masking"] == "token"
+    assert config["context_length"] == 4  # the tiny preset's trunk, not RPTConfig's default
+    modes = _experiment("finetune_modes.py", tiny_run, tmp_path / "modes", "--modes", "head", "1", "--demos", "3")
+    rows = json.loads((modes["results"] / "pick" / "table.json").read_text())["rows"]
+    assert [r["mode"] for r in rows] == ["linear probe", "last 1 block(s)"]

@@ -45,6 +45,19 @@ class ExpertNoise:
         if self.timing >= 1:
             raise ValueError(f"ExpertNoise.timing must be < 1 (a fraction); got {self.timing}.")
 
+    def scaled(self, factor: float) -> ExpertNoise:
+        """The same noise with the pose terms (position, yaw) multiplied by ``factor``.
+
+        Timing is left alone: it changes how fast, not whether, the expert succeeds.
+
+        Examples:
+            >>> ExpertNoise(position=0.005, yaw=0.1, timing=0.2).scaled(4.0).position
+            0.02
+        """
+        if factor < 0:
+            raise ValueError(f"noise scale must be >= 0; got {factor}.")
+        return dataclasses.replace(self, position=self.position * factor, yaw=self.yaw * factor)
+
 
 DEFAULT_NOISE = ExpertNoise(position=0.005, yaw=np.deg2rad(5.0), timing=0.2)
 """5 mm / 5 deg pose noise and ±20% timing: diverse demonstrations that still succeed."""

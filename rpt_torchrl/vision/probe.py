@@ -151,13 +151,14 @@ def encode_images(
 
 
 def privileged_target(data, spec: str) -> torch.Tensor:
-    """The probe target ``spec`` from a dataset's rows: ``NAME`` or ``NAME:sorted`` / ``NAME:mean``.
+    """The probe target ``spec`` from a dataset's rows: ``NAME`` or ``NAME:sorted|mean|target``.
 
     ``NAME`` is a ``("privileged", NAME)`` entry, flattened. For per-object entries
-    ``[N, K, 3]`` (``object_pos``): ``:sorted`` orders each frame's objects by x and
-    ``:mean`` takes their centroid. Object *slots* are not visible in the pixels (the tasks
-    permute the colours every episode), so the slot-ordered target is not identifiable from
-    images; the sorted and mean ones are.
+    ``[N, K, 3]`` (``object_pos``): ``:sorted`` orders each frame's objects by x, ``:mean``
+    takes their centroid and ``:target`` the task's target object (the red cube of pick and
+    stack: the one the policy must find). Object *slots* are not visible in the pixels (the
+    distractors' colours are random), so the slot-ordered target is not identifiable from
+    images; the other three are.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -167,6 +168,9 @@ def privileged_target(data, spec: str) -> torch.Tensor:
         [[0.25, 1.0, 0.0, 0.5, 0.0, 0.0]]
         >>> privileged_target(data, "object_pos:mean").tolist()
         [[0.375, 0.5, 0.0]]
+        >>> data["privileged", "target"] = torch.tensor([[1]])
+        >>> privileged_target(data, "object_pos:target").tolist()
+        [[0.25, 1.0, 0.0]]
     """
     name, _, mode = spec.partition(":")
     y = data.get((PRIVILEGED, name)).float()
@@ -177,8 +181,11 @@ def privileged_target(data, spec: str) -> torch.Tensor:
             y = torch.gather(y, 1, y[..., 0].argsort(dim=1).unsqueeze(-1).expand_as(y))
         elif mode == "mean":
             y = y.mean(1)
+        elif mode == "target":
+            index = data.get((PRIVILEGED, "target")).reshape(-1).long()
+            y = y[torch.arange(y.shape[0]), index]
         else:
-            raise ValueError(f"target {spec!r}: mode {mode!r} is unknown; allowed: 'sorted', 'mean'.")
+            raise ValueError(f"target {spec!r}: mode {mode!r} is unknown; allowed: 'sorted', 'mean', 'target'.")
     return y.reshape(y.shape[0], -1)
 
 

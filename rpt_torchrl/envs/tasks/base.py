@@ -30,6 +30,8 @@ CUBE_HALF_SIZE = 0.025
 STILL_SPEED = 0.01
 """An object moving slower than this (m/s) counts as still."""
 
+MIN_COLOUR_DISTANCE = 0.5
+"""RGB distance a distractor keeps from every role colour (orange is 0.36 from red)."""
 RED, BLUE = 0, 2
 """Rows of :data:`CUBE_COLOURS` given to objects with a role (the target is always red)."""
 CUBE_COLOURS = np.array(
@@ -224,7 +226,9 @@ class FrankaTask(composer.Task, abc.ABC):
     def _colours(self, physics, random_state) -> np.ndarray:
         """[N, 3] rgb per object: role colours fixed, the rest a random draw of the others."""
         roles = self.role_colours(physics)
-        free = [c for c in random_state.permutation(len(CUBE_COLOURS)) if c not in roles.values()]
+        # Distractors never take a colour a 64 px camera could confuse with a role's (orange vs red).
+        free = [c for c in random_state.permutation(len(CUBE_COLOURS))
+                if all(np.linalg.norm(CUBE_COLOURS[c] - CUBE_COLOURS[r]) > MIN_COLOUR_DISTANCE for r in roles.values())]
         rows = [roles[i] if i in roles else free.pop() for i in range(len(self._objects))]
         return CUBE_COLOURS[rows]
 

@@ -1,0 +1,314 @@
+"""Shared runner of the issue-7 experiments: resumable CLI steps, parallel jobs, tables and plots.
+
+Every experiment point is a *job*: a short chain of ``rpt-torchrl`` commands (pre-train a
+variant, fine-tune, evaluate), each skipped when its output already exists, so a stopped
+experiment resumes. Jobs run concurrently (``--parallel``, one torch thread each: on a shared
+2-core machine that is several times faster than two threads per process). Results go to
+``results/<experiment>/`` as ``table.md``, ``table.json`` and a PNG with 95% Wilson intervals,
+with the commands and the machine that produced them.
+
+Experiments build on a ``small`` pipeline run (``rpt-torchrl pipeline --preset small``): its
+datasets, encoder and pre-training run are the shared starting point of every point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+EVAL_SEED = 1_000_000
+
+
+@dataclasses.dataclass
+class Step:
+    """One command and the file that exists once it has finished."""
+
+    argv: list[str]
+    done: pathlib.Path
+    min_episodes: int | None = None
+    """For a dataset's ``meta.json``: finished once it holds this many episodes."""
+
+    def finished(self) -> bool:
+        if not self.done.exists():
+            return False
+        if self.done.name == "summary.json":
+            return bool(json.loads(self.done.read_text()).get("finished"))
+        if self.min_episodes is not None:
+            return json.loads(self.done.read_text())["num_episodes"] >= self.min_episodes
+        return True
+
+    @property
+    def command(self) -> str:
+        return shlex.join(self.argv)
+
+
+@dataclasses.dataclass
+class Job:
+    """A named chain of steps run in order (a later step needs the earlier ones)."""
+
+    name: str
+    steps: list[Step]
+
+
+def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
+    """The options every experiment script shares."""
+    parser.add_argument("--base", default="runs/small",
+                        help="a `rpt-torchrl pipeline --preset small` output: data/, encoded/, pretrain/")
+    parser.add_argument("--work", default=f"runs/experiments/{name}", help="where this experiment's runs go")
+    parser.add_argument("--results", default=f"results/{name}", help="where its table and plot go")
+    parser.add_argument("--epochs", type=int, default=12, help="fine-tuning epochs at the largest demo count")
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--parallel", type=int, default=2, help="jobs at once (one torch thread each)")
+    parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    parser.add_argument("--report-only", action="store_true",
+                        help="write the table from the points finished so far, run nothing")
+
+
+def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike, run: pathlib.Path, task: str,
+                   episodes: int, epochs: int, eval_episodes: int, trainable: str = "all",
+                   config: Sequence[str] = (), workers: int = 1) -> list[Step]:
+    """Fine-tune (resuming a stopped run) then evaluate on ``eval_episodes`` unseen layouts."""
+    checkpoint = run / "finetune" / "checkpoint.pt"
+    fine = ["rpt-torchrl", "finetune", "--data", *map(str, data), "--init", str(init), "--episodes", str(episodes),
+            "--epochs", str(epochs), "--trainable", trainable, "--out", str(run / "finetune"), "--threads", "1",
+            "--quiet"]
+    if config:
+        fine += ["--config", *config]
+    if checkpoint.exists():
+        fine.append("--resume")
+    evaluate = ["rpt-torchrl", "evaluate", "--policy", str(run / "finetune"), "--task", task, "--episodes",
+                str(eval_episodes), "--seed", str(EVAL_SEED), "--workers", str(workers), "--threads", "1",
+                "--out", str(run / "eval"), "--quiet"]
+    return [Step(fine, run / "finetune" / "summary.json"), Step(evaluate, run / "eval" / "results.json")]
+
+
+def pretrain_step(*, data: Sequence[str | os.PathLike], run: pathlib.Path, epochs: int,
+                  config: Sequence[str] = ()) -> Step:
+    argv = ["rpt-torchrl", "pretrain", "--data", *map(str, data), "--out", str(run), "--epochs", str(epochs),
+            "--threads", "1", "--quiet"]
+    if config:
+        argv += ["--config", *config]
+    if (run / "checkpoint.pt").exists():
+        argv.append("--resume")
+    return Step(argv, run / "summary.json")
+
+
+def scaled_epochs(epochs: int, demos: int, reference: int) -> int:
+    """Epochs that give ``demos`` demonstrations the gradient steps ``reference`` gets in ``epochs``.
+
+    With few demonstrations a fixed epoch count is a handful of gradient steps: equal steps keeps
+    the comparison about data, not optimisation length.
+    """
+    return max(epochs, math.ceil(epochs * reference / demos))
+
+
+def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_run: bool = False,
+             report_only: bool = False) -> None:
+    """Runs the jobs, ``parallel`` at a time, each step's output to ``log_dir/<job>.log``.
+
+    Raises:
+        RuntimeError: naming every job whose command failed (the others still run to the end).
+    """
+    if report_only:
+        return
+    log_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def run(job: Job) -> str | None:
+        for step in job.steps:
+            if step.finished():
+                continue
+            print(f"[{time.strftime('%H:%M:%S')}] {job.name}: {step.command}", flush=True)
+            if dry_run:
+                continue
+            with open(log_dir / f"{job.name}.log", "a") as log:
+                log.write(f"\n$ {step.command}\n")
+                log.flush()
+                code = subprocess.call(step.argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+            if code != 0:
+                return f"{job.name}: `{step.command}` exited {code} (see {log_dir / job.name}.log)"
+        print(f"[{time.strftime('%H:%M:%S')}] {job.name}: done", flush=True)
+        return None
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
+        failures = [f for f in pool.map(run, jobs) if f]
+    if failures:
+        raise RuntimeError("some experiment jobs failed:\n" + "\n".join(failures))
+
+
+def point(run: pathlib.Path, **fields: Any) -> dict[str, Any] | None:
+    """One table row: ``fields`` plus the evaluation and fine-tuning figures of ``run``.
+
+    ``None`` while the point is not evaluated yet (the table lists it as not measured).
+    """
+    if not (run / "eval" / "results.json").exists():
+        return None
+    result = json.loads((run / "eval" / "results.json").read_text())
+    summary = json.loads((run / "finetune" / "summary.json").read_text())
+    return {**fields, "successes": result["successes"], "episodes": result["episodes"],
+            "success_rate": result["success_rate"], "ci95": result["ci95"], "eval_seeds": result["seeds"],
+            "val_bc_loss": (summary.get("validation") or {}).get("bc_loss"),
+            "train_episodes": summary["train_episodes"], "finetune_steps": summary["step"],
+            "finetune_s": summary["elapsed_s"], "eval_s": result["elapsed_s"]}
+
+
+def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[Job, dict[str, Any] | None]],
+                  columns: Sequence[str], argv: Sequence[str], prep: Sequence[Job] = (),
+                  notes: str = "") -> list[dict[str, Any]]:
+    """``table.md`` (the rows, the command, the machine, every step's command) and ``table.json``.
+
+    ``points`` pairs each point's job with its row; a ``None`` row (not evaluated yet) is
+    listed as not measured. Returns the measured rows.
+    """
+    jobs = [*prep, *(job for job, _ in points)]
+    missing = [job.name for job, row in points if row is None]
+    rows = [row for _, row in points if row is not None]
+    from rpt_torchrl.data.format import write_json_atomic
+    from rpt_torchrl.pipeline import machine_description
+
+    results.mkdir(parents=True, exist_ok=True)
+    header = [*columns, "success", "rate", "95% CI", "val BC loss", "fine-tune steps"]
+    lines = [f"# {title}", "", f"`python {shlex.join(argv)}`", "", f"Machine: {machine_description()}.", "",
+             "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for row in rows:
+        low, high = row["ci95"]
+        loss = f"{row['val_bc_loss']:.4f}" if row["val_bc_loss"] is not None else "–"
+        lines.append("| " + " | ".join(str(row[c]) for c in columns) +
+                     f" | {row['successes']}/{row['episodes']} | {row['success_rate']:.1%} | {low:.1%}–{high:.1%}"
+                     f" | {loss} | {row['finetune_steps']} |")
+    if notes:
+        lines += ["", notes]
+    if missing:
+        lines += ["", f"Not measured yet (rerun the command to run them): {', '.join(missing)}."]
+    lines += ["", f"Evaluation seeds {EVAL_SEED}.. (unseen layouts; `rpt-torchrl evaluate` refuses any overlap "
+              "with the demonstrations' seeds).", "", "<details><summary>every command</summary>", "", "```bash"]
+    lines += [step.command for job in jobs for step in job.steps]
+    lines += ["```", "</details>", ""]
+    (results / "table.md").write_text("\n".join(lines))
+    write_json_atomic(results / "table.json", {"title": title, "command": shlex.join(argv),
+                                               "machine": machine_description(), "rows": rows,
+                                               "not_measured": missing})
+    return rows
+
+
+def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[str, Any]]]], *, xlabel: str,
+               title: str, categorical: bool = False) -> None:
+    """Success rate vs ``x`` per series, with 95% Wilson intervals as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = {k: v for k, v in series.items() if v[1]}
+    if not series:
+        return
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    names = list(series)
+    for k, (label, (xs, rows)) in enumerate(series.items()):
+        rates = [r["success_rate"] for r in rows]
+        low = [r["success_rate"] - r["ci95"][0] for r in rows]
+        high = [r["ci95"][1] - r["success_rate"] for r in rows]
+        positions = [i + 0.12 * (k - (len(names) - 1) / 2) for i in range(len(xs))] if categorical else xs
+        ax.errorbar(positions, rates, yerr=[low, high], marker="o", capsize=3, label=label,
+                    linestyle="none" if categorical else "-")
+        if categorical:
+            ax.set_xticks(range(len(xs)), [str(x) for x in xs])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    if len(names) > 1:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def base_paths(base: str | os.PathLike) -> dict[str, pathlib.Path]:
+    """The pipeline run's pieces; raises naming what is missing and how to make it."""
+    base = pathlib.Path(base)
+    paths = {"base": base, "encoder": base / "vision" / "encoder.pt", "pretrain": base / "pretrain",
+             "encoded": base / "encoded", "data": base / "data"}
+    if not (paths["pretrain"] / "summary.json").exists() or not (paths["encoded"] / "pick" / "meta.json").exists():
+        sys.exit(f"--base {base} has no finished pipeline run: run `rpt-torchrl pipeline --preset small "
+                 f"--out {base}` first (or pass --base to one).")
+    return paths
+
+
+TASK_SEEDS = {"pick": 0, "bin_pick": 100_000, "stack": 200_000, "destack": 300_000}
+"""The pipeline's collection seeds (``rpt_torchrl.pipeline.TASK_SEEDS``)."""
+
+
+def task_data_job(paths: dict[str, pathlib.Path], task: str, *, episodes: int, keep_failures: bool = False,
+                  name: str | None = None, noise_scale: float = 1.0) -> Job:
+    """Collect ``task`` like the pipeline did (same seeds, image size) and encode it with its encoder."""
+    name = name or task
+    data, encoded = paths["data"] / name, paths["encoded"] / name
+    image_size = json.loads((paths["data"] / "pick" / "meta.json").read_text())["image_size"]
+    collect = ["rpt-torchrl", "collect", "--task", task, "--episodes", str(episodes), "--out", str(data),
+               "--image-size", str(image_size), "--seed", str(TASK_SEEDS[task]), "--workers", "2", "--quiet"]
+    if keep_failures:
+        collect.append("--keep-failures")
+    if noise_scale != 1.0:
+        collect += ["--noise-scale", str(noise_scale)]
+    encode = ["rpt-torchrl", "encode", "--data", str(data), "--encoder", str(paths["encoder"]), "--out",
+              str(encoded), "--quiet"]
+    return Job(f"data_{name}", [Step(collect, data / "meta.json", min_episodes=episodes),
+                                Step(encode, encoded / "meta.json", min_episodes=episodes)])
+
+
+def trunk_overrides(pretrain: pathlib.Path) -> list[str]:
+    """``--config`` pairs that give a scratch run the pre-trained run's architecture."""
+    config = _model_config(pretrain)["model_config"]
+    names = ("hidden_dim", "num_blocks", "num_heads", "mlp_ratio", "context_length", "chunk_size", "dropout")
+    return [f"{n}={config[n]}" for n in names]
+
+
+def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, init: str, task: str, demos: int,
+                       epochs: int, eval_episodes: int, trainable: str = "all") -> bool:
+    """Links the pipeline's own fine-tuning + evaluation as this point when they are the same run.
+
+    Same init, task, demonstrations, epochs, full fine-tuning and evaluation episodes: the
+    pipeline already measured this point, so it is not trained twice.
+    """
+    report = paths["base"] / "report.json"
+    if run.exists() or not report.exists() or trainable != "all":
+        return False
+    r = json.loads(report.read_text())
+    settings = r["preset_settings"]
+    if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"]) != \
+            (task, demos, epochs, eval_episodes):
+        return False
+    run.mkdir(parents=True)
+    (run / "finetune").symlink_to((paths["base"] / f"finetune_{init}").resolve(), target_is_directory=True)
+    (run / "eval").symlink_to((paths["base"] / f"eval_{init}").resolve(), target_is_directory=True)
+    return True
+
+
+def _model_config(pretrain: pathlib.Path) -> dict[str, Any]:
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+
+    return load_checkpoint(pretrain / "checkpoint.pt", kind="pretrain")
+
+
+def masking_settings(pretrain: pathlib.Path) -> dict[str, str]:
+    """The base run's masking as ``--config`` values (``mask_ratio_range`` as ``low,high``)."""
+    config = _model_config(pretrain)["model_config"]
+    return {"masking": config["masking"], "mask_ratio_range": ",".join(str(v) for v in config["mask_ratio_range"])}
+
+
+def pretrain_data(pretrain: pathlib.Path) -> list[str]:
+    """The encoded datasets the base run pre-trained on."""
+    return list(_model_config(pretrain)["data"]["paths"])

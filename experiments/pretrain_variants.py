@@ -1,0 +1,92 @@
+"""Issue 7 (d) and (e): pre-training variants — masking strategy, mask ratio range, context length.
+
+Each variant pre-trains its own trunk on the ``--base`` pipeline's pre-training data (same
+epochs as the base run), then fine-tunes on the first N demonstrations of ``--task`` and is
+evaluated on unseen layouts. The base run's own variant is reused, not trained again.
+
+    python experiments/pretrain_variants.py --base runs/small --study masking
+    python experiments/pretrain_variants.py --base runs/small --study context_length
+    python experiments/pretrain_variants.py --base runs/small --study custom --variants "masking=causal" ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+
+import grid  # noqa: E402
+
+STUDIES = {
+    "masking": ["masking=token", "masking=timestep", "masking=modality", "masking=causal",
+                "mask_ratio_range=0.1,0.9", "mask_ratio_range=0.4,0.9"],
+    "context_length": ["context_length=1", "context_length=4", "context_length=8", "context_length=16"],
+}
+"""Each variant is RPTConfig changes (space-separated NAME=VALUE) relative to the base run."""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    grid.common_arguments(parser, name="pretrain_variants")
+    parser.add_argument("--study", default="masking", choices=[*STUDIES, "custom"])
+    parser.add_argument("--variants", nargs="+", default=None, help="override the study's variants")
+    parser.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"])
+    parser.add_argument("--demos", type=int, default=100)
+    parser.add_argument("--pretrain-epochs", type=int, default=None, help="default: the base run's")
+    args = parser.parse_args()
+    paths = grid.base_paths(args.base)
+    variants = args.variants or STUDIES.get(args.study)
+    if not variants:
+        parser.error("--study custom needs --variants")
+    work, results = pathlib.Path(args.work) / args.study, pathlib.Path(args.results) / args.study
+    base_summary = json.loads((paths["pretrain"] / "summary.json").read_text())
+    pre_epochs = args.pretrain_epochs or base_summary["epochs"]
+    base_config = {pair.split("=")[0]: pair.split("=")[1] for pair in grid.trunk_overrides(paths["pretrain"])}
+    base_config.update(grid.masking_settings(paths["pretrain"]))
+    pretrain_data = grid.pretrain_data(paths["pretrain"])
+
+    jobs, keys = [], []
+    for variant in variants:
+        changes = dict(pair.split("=", 1) for pair in variant.split())
+        name = "_".join(f"{k}-{v}" for k, v in changes.items()).replace(",", "-")
+        run = work / name
+        is_base = all(base_config.get(k) == v for k, v in changes.items()) and pre_epochs == base_summary["epochs"]
+        steps = []
+        if is_base:
+            init = paths["pretrain"]
+            grid.reuse_pipeline_run(run, paths, init="rpt", task=args.task, demos=args.demos, epochs=args.epochs,
+                                    eval_episodes=args.eval_episodes)
+        else:
+            init = run / "pretrain"
+            config = [f"{k}={v}" for k, v in {**{k: base_config[k] for k in base_config}, **changes}.items()]
+            steps.append(grid.pretrain_step(data=pretrain_data, run=init, epochs=pre_epochs, config=config))
+        steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=init, run=run, task=args.task,
+                                     episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes)
+        jobs.append(grid.Job(name, steps))
+        keys.append((variant, run, init, is_base))
+    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    if args.dry_run:
+        return
+    points = []
+    for job, (variant, run, init, is_base) in zip(jobs, keys):
+        row = grid.point(run, variant=variant + (" (base run)" if is_base else ""))
+        if row is not None:
+            pre = json.loads((init / "summary.json").read_text())["validation"] or {}
+            row["pretrain_val_loss"] = round(pre.get("masked_loss", float("nan")), 4)
+        points.append((job, row))
+    rows = grid.write_results(results, title=f"Pre-training variants ({args.study}): fine-tuned on {args.task}, "
+                              f"{args.demos} demos", points=points, columns=["variant", "pretrain_val_loss"],
+                              argv=sys.argv,
+                              notes="pretrain_val_loss: each variant's own held-out masked loss (its own masks, "
+                                    "so not comparable across masking strategies).")
+    grid.plot_rates(results / "success.png", {"RPT": ([r["variant"].split(" ")[0] for r in rows], rows)},
+                    xlabel="pre-training variant", title=f"{args.task}, {args.demos} demos: {args.study}",
+                    categorical=True)
+    print((results / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

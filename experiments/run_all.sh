@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Issue 7: the small pipeline run, then every experiment on top of it, in the order of what
+# they tell (each resumes where it stopped; rerun the same command after an interruption).
+#
+#   experiments/run_all.sh [BASE_RUN] [EVAL_EPISODES]
+#
+# On 2 CPU cores: the pipeline ~40 min, then roughly 5 min per experiment point (one
+# fine-tuning + 50 evaluation episodes; stack points about twice that).
+set -euo pipefail
+BASE=${1:-runs/small}
+EVAL=${2:-50}
+cd "$(dirname "$0")/.."
+run() { echo "+ $*"; "$@"; }
+[ -f "$BASE/report.json" ] || run rpt-torchrl pipeline --preset small --out "$BASE" --quiet
+mkdir -p results/small_preset
+cp "$BASE/report.md" "$BASE/report.json" "$BASE/success.png" results/small_preset/
+common=(--base "$BASE" --eval-episodes "$EVAL")
+run python experiments/sample_complexity.py "${common[@]}" --task pick --demos 10 25 50 100
+run python experiments/finetune_modes.py "${common[@]}" --task pick --demos 100 --modes head 1 2 3 all
+run python experiments/pretrain_variants.py "${common[@]}" --study context_length
+run python experiments/pretrain_variants.py "${common[@]}" --study masking
+run python experiments/sample_complexity.py "${common[@]}" --task stack --demos 25 50 100
+run python experiments/cross_task.py "${common[@]}" --task stack --demos 50
