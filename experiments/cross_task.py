@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--noise-scale", type=float, default=4.0, help="expert pose noise of the failures variant")
     parser.add_argument("--pretrain-epochs", type=int, default=None, help="default: the base run's")
     args = parser.parse_args()
-    paths = grid.base_paths(args.base)
+    paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
     base_summary = json.loads((paths["pretrain"] / "summary.json").read_text())
     pre_epochs = args.pretrain_epochs or base_summary["epochs"]
@@ -69,10 +69,12 @@ def main() -> None:
                                                               grid.masking_settings(paths["pretrain"]).items())]))
         steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=start, run=run, task=args.task,
                                      episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
+                                     temporal_ensemble=args.temporal_ensemble,
                                      config=trunk if init == "scratch" else ())
         jobs.append(grid.Job(init, steps))
         keys.append((label, run))
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
+                  report_only=args.report_only)
     if args.dry_run:
         return
     points = [(job, grid.point(run, pretraining=label)) for job, (label, run) in zip(jobs, keys)]

@@ -26,7 +26,7 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=["head", "1", "2", "3", "all"],
                         help="head (linear probe), K (last K blocks), all (full fine-tuning)")
     args = parser.parse_args()
-    paths = grid.base_paths(args.base)
+    paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
 
     prep = grid.task_data_job(paths, args.task, episodes=args.demos + max(2, args.demos // 10))
@@ -35,12 +35,15 @@ def main() -> None:
     for mode in args.modes:
         run = work / f"trainable_{mode}"
         grid.reuse_pipeline_run(run, paths, init="rpt", task=args.task, demos=args.demos, epochs=args.epochs,
-                                eval_episodes=args.eval_episodes, trainable=mode)
+                                eval_episodes=args.eval_episodes, trainable=mode,
+                                temporal_ensemble=args.temporal_ensemble)
         jobs.append(grid.Job(f"trainable_{mode}", grid.finetune_steps(
             data=[paths["encoded"] / args.task], init=paths["pretrain"], run=run, task=args.task,
-            episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes, trainable=mode)))
+            episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes, trainable=mode,
+            temporal_ensemble=args.temporal_ensemble)))
         keys.append((mode, run))
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
+                  report_only=args.report_only)
     if args.dry_run:
         return
     label = {"head": "linear probe", "all": "full"}

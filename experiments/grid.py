@@ -67,8 +67,11 @@ def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
                         help="a `rpt-torchrl pipeline --preset small` output: data/, encoded/, pretrain/")
     parser.add_argument("--work", default=f"runs/experiments/{name}", help="where this experiment's runs go")
     parser.add_argument("--results", default=f"results/{name}", help="where its table and plot go")
-    parser.add_argument("--epochs", type=int, default=12, help="fine-tuning epochs at the largest demo count")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help="fine-tuning epochs at the largest demo count (default: the base run's)")
     parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--temporal-ensemble", type=float, default=None, metavar="DECAY",
+                        help="evaluate with temporal ensembling (default: as the base run; 0: open-loop chunks)")
     parser.add_argument("--parallel", type=int, default=2, help="jobs at once (one torch thread each)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     parser.add_argument("--report-only", action="store_true",
@@ -77,7 +80,7 @@ def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
 
 def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike, run: pathlib.Path, task: str,
                    episodes: int, epochs: int, eval_episodes: int, trainable: str = "all",
-                   config: Sequence[str] = (), workers: int = 1) -> list[Step]:
+                   config: Sequence[str] = (), workers: int = 1, temporal_ensemble: float | None = None) -> list[Step]:
     """Fine-tune (resuming a stopped run) then evaluate on ``eval_episodes`` unseen layouts."""
     checkpoint = run / "finetune" / "checkpoint.pt"
     fine = ["rpt-torchrl", "finetune", "--data", *map(str, data), "--init", str(init), "--episodes", str(episodes),
@@ -90,6 +93,8 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
     evaluate = ["rpt-torchrl", "evaluate", "--policy", str(run / "finetune"), "--task", task, "--episodes",
                 str(eval_episodes), "--seed", str(EVAL_SEED), "--workers", str(workers), "--threads", "1",
                 "--out", str(run / "eval"), "--quiet"]
+    if temporal_ensemble:
+        evaluate += ["--temporal-ensemble", str(temporal_ensemble)]
     return [Step(fine, run / "finetune" / "summary.json"), Step(evaluate, run / "eval" / "results.json")]
 
 
@@ -236,6 +241,18 @@ def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[
     plt.close(fig)
 
 
+def resolve_defaults(args: argparse.Namespace) -> dict[str, pathlib.Path]:
+    """The base run's paths; ``--epochs`` and ``--temporal-ensemble`` default to the base run's."""
+    paths = base_paths(args.base)
+    report = json.loads((paths["base"] / "report.json").read_text()) if (paths["base"] / "report.json").exists() else {}
+    settings = report.get("preset_settings", {})
+    if args.epochs is None:
+        args.epochs = settings.get("finetune_epochs", 12)
+    if args.temporal_ensemble is None:
+        args.temporal_ensemble = settings.get("temporal_ensemble")
+    return paths
+
+
 def base_paths(base: str | os.PathLike) -> dict[str, pathlib.Path]:
     """The pipeline run's pieces; raises naming what is missing and how to make it."""
     base = pathlib.Path(base)
@@ -277,19 +294,20 @@ def trunk_overrides(pretrain: pathlib.Path) -> list[str]:
 
 
 def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, init: str, task: str, demos: int,
-                       epochs: int, eval_episodes: int, trainable: str = "all") -> bool:
+                       epochs: int, eval_episodes: int, trainable: str = "all",
+                       temporal_ensemble: float | None = None) -> bool:
     """Links the pipeline's own fine-tuning + evaluation as this point when they are the same run.
 
-    Same init, task, demonstrations, epochs, full fine-tuning and evaluation episodes: the
-    pipeline already measured this point, so it is not trained twice.
+    Same init, task, demonstrations, epochs, full fine-tuning and evaluation (episodes,
+    execution): the pipeline already measured this point, so it is not trained twice.
     """
     report = paths["base"] / "report.json"
     if run.exists() or not report.exists() or trainable != "all":
         return False
     r = json.loads(report.read_text())
     settings = r["preset_settings"]
-    if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"]) != \
-            (task, demos, epochs, eval_episodes):
+    if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"],
+            settings.get("temporal_ensemble") or None) != (task, demos, epochs, eval_episodes, temporal_ensemble or None):
         return False
     run.mkdir(parents=True)
     (run / "finetune").symlink_to((paths["base"] / f"finetune_{init}").resolve(), target_is_directory=True)

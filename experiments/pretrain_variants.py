@@ -37,7 +37,7 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=100)
     parser.add_argument("--pretrain-epochs", type=int, default=None, help="default: the base run's")
     args = parser.parse_args()
-    paths = grid.base_paths(args.base)
+    paths = grid.resolve_defaults(args)
     variants = args.variants or STUDIES.get(args.study)
     if not variants:
         parser.error("--study custom needs --variants")
@@ -58,16 +58,18 @@ def main() -> None:
         if is_base:
             init = paths["pretrain"]
             grid.reuse_pipeline_run(run, paths, init="rpt", task=args.task, demos=args.demos, epochs=args.epochs,
-                                    eval_episodes=args.eval_episodes)
+                                    eval_episodes=args.eval_episodes, temporal_ensemble=args.temporal_ensemble)
         else:
             init = run / "pretrain"
             config = [f"{k}={v}" for k, v in {**{k: base_config[k] for k in base_config}, **changes}.items()]
             steps.append(grid.pretrain_step(data=pretrain_data, run=init, epochs=pre_epochs, config=config))
         steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=init, run=run, task=args.task,
-                                     episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes)
+                                     episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
+                                     temporal_ensemble=args.temporal_ensemble)
         jobs.append(grid.Job(name, steps))
         keys.append((variant, run, init, is_base))
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
+                  report_only=args.report_only)
     if args.dry_run:
         return
     points = []

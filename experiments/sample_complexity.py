@@ -29,7 +29,7 @@ def main() -> None:
     parser.add_argument("--demos", type=int, nargs="+", default=[10, 25, 50, 100])
     parser.add_argument("--inits", nargs="+", default=["rpt", "scratch"], choices=["rpt", "scratch"])
     args = parser.parse_args()
-    paths = grid.base_paths(args.base)
+    paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
 
     prep = grid.task_data_job(paths, args.task, episodes=max(args.demos) + max(2, max(args.demos) // 10))
@@ -42,13 +42,15 @@ def main() -> None:
             run = work / f"{init}_{demos}"
             epochs = grid.scaled_epochs(args.epochs, demos, max(args.demos))
             grid.reuse_pipeline_run(run, paths, init=init, task=args.task, demos=demos, epochs=epochs,
-                                    eval_episodes=args.eval_episodes)
+                                    eval_episodes=args.eval_episodes, temporal_ensemble=args.temporal_ensemble)
             jobs.append(grid.Job(f"{init}_{demos}", grid.finetune_steps(
                 data=data, init=paths["pretrain"] if init == "rpt" else "scratch", run=run, task=args.task,
                 episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes,
+                temporal_ensemble=args.temporal_ensemble,
                 config=scratch_config if init == "scratch" else ())))
             keys.append((init, demos, run))
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
+                  report_only=args.report_only)
     if args.dry_run:
         return
     points = [(job, grid.point(run, init=init, demos=demos)) for job, (init, demos, run) in zip(jobs, keys)]

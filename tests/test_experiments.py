@@ -1,0 +1,66 @@
+"""The experiment runner's bookkeeping (experiments/grid.py); the scripts themselves run in
+tests/test_pipeline.py on the tiny pipeline's output."""
+
+import json
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "experiments"))
+
+import grid  # noqa: E402
+
+
+def test_scaled_epochs_give_equal_steps():
+    assert grid.scaled_epochs(16, 100, 100) == 16
+    assert grid.scaled_epochs(16, 25, 100) == 64
+    assert grid.scaled_epochs(16, 30, 100) == 54  # rounded up, never fewer steps
+
+
+def test_a_step_is_finished_only_when_its_output_says_so(tmp_path):
+    summary = tmp_path / "summary.json"
+    step = grid.Step(["true"], summary)
+    assert not step.finished()
+    summary.write_text(json.dumps({"finished": False}))
+    assert not step.finished()  # a stopped run resumes
+    summary.write_text(json.dumps({"finished": True}))
+    assert step.finished()
+    meta = tmp_path / "meta.json"
+    meta.write_text(json.dumps({"num_episodes": 5}))
+    assert not grid.Step(["true"], meta, min_episodes=10).finished()  # the dataset must grow
+    assert grid.Step(["true"], meta, min_episodes=5).finished()
+
+
+def test_jobs_run_in_order_and_failures_are_named(tmp_path):
+    marker = tmp_path / "a.txt"
+    ok = grid.Job("ok", [grid.Step(["bash", "-c", f"echo one > {marker}"], marker),
+                         grid.Step(["bash", "-c", f"echo two >> {marker}"], tmp_path / "never")])
+    bad = grid.Job("bad", [grid.Step(["bash", "-c", "exit 3"], tmp_path / "nothing")])
+    with pytest.raises(RuntimeError, match="bad: `bash -c 'exit 3'` exited 3"):
+        grid.run_jobs([ok, bad], parallel=2, log_dir=tmp_path / "logs")
+    assert marker.read_text() == "one\ntwo\n"
+    # finished steps are skipped on a rerun (the first step's output exists)
+    grid.run_jobs([grid.Job("again", ok.steps[:1])], parallel=1, log_dir=tmp_path / "logs")
+    assert marker.read_text() == "one\ntwo\n"
+
+
+def test_results_list_unmeasured_points(tmp_path):
+    run = tmp_path / "point"
+    (run / "eval").mkdir(parents=True)
+    (run / "finetune").mkdir()
+    (run / "eval" / "results.json").write_text(json.dumps(
+        {"successes": 5, "episodes": 50, "success_rate": 0.1, "ci95": [0.04, 0.21], "seeds": [1_000_000, 1_000_049],
+         "elapsed_s": 1.0}))
+    (run / "finetune" / "summary.json").write_text(json.dumps(
+        {"validation": {"bc_loss": 0.05}, "train_episodes": 25, "step": 100, "elapsed_s": 2.0, "finished": True}))
+    done, pending = grid.Job("rpt_25", []), grid.Job("scratch_25", [])
+    points = [(done, grid.point(run, init="rpt", demos=25)), (pending, grid.point(tmp_path / "missing", init="s"))]
+    rows = grid.write_results(tmp_path / "out", title="t", points=points, columns=["init", "demos"], argv=["x.py"])
+    assert [r["init"] for r in rows] == ["rpt"]
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "| rpt | 25 | 5/50 | 10.0% | 4.0%–21.0% | 0.0500 | 100 |" in table
+    assert "Not measured yet (rerun the command to run them): scratch_25." in table
+    assert json.loads((tmp_path / "out" / "table.json").read_text())["not_measured"] == ["scratch_25"]
+    grid.plot_rates(tmp_path / "out" / "p.png", {"rpt": ([25], rows)}, xlabel="demos", title="t")
+    assert (tmp_path / "out" / "p.png").stat().st_size > 0
