@@ -14,7 +14,6 @@ unseen stack layouts:
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
@@ -25,9 +24,7 @@ import grid  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    grid.common_arguments(parser, name="cross_task")
-    parser.add_argument("--task", default="stack", choices=["stack", "destack", "pick", "bin_pick"])
+    parser = grid.experiment_parser(__doc__, name="cross_task", task="stack")
     parser.add_argument("--demos", type=int, default=50)
     parser.add_argument("--inits", nargs="+", default=["scratch", "base", "in_task", "with_failures"],
                         choices=["scratch", "base", "in_task", "with_failures"])

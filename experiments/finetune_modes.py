@@ -9,7 +9,6 @@ read-out; ``all`` everything), then is evaluated on unseen layouts.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
@@ -19,9 +18,7 @@ import grid  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    grid.common_arguments(parser, name="finetune_modes")
-    parser.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"])
+    parser = grid.experiment_parser(__doc__, name="finetune_modes")
     parser.add_argument("--demos", type=int, default=100)
     parser.add_argument("--modes", nargs="+", default=["head", "1", "2", "3", "all"],
                         help="head (linear probe), K (last K blocks), all (full fine-tuning)")

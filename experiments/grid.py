@@ -61,6 +61,15 @@ class Job:
     steps: list[Step]
 
 
+def experiment_parser(doc: str | None, *, name: str, task: str = "pick") -> argparse.ArgumentParser:
+    """An experiment script's parser: its docstring as help, the shared options, ``--task``."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    common_arguments(parser, name=name)
+    parser.add_argument("--task", default=task, choices=["pick", "bin_pick", "stack", "destack"],
+                        help="the fine-tuning and evaluation task")
+    return parser
+
+
 def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
     """The options every experiment script shares."""
     parser.add_argument("--base", default="runs/small",

@@ -11,7 +11,6 @@ evaluated on unseen layouts. The base run's own variant is reused, not trained a
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
@@ -29,11 +28,9 @@ STUDIES = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    grid.common_arguments(parser, name="pretrain_variants")
+    parser = grid.experiment_parser(__doc__, name="pretrain_variants")
     parser.add_argument("--study", default="masking", choices=[*STUDIES, "custom"])
     parser.add_argument("--variants", nargs="+", default=None, help="override the study's variants")
-    parser.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"])
     parser.add_argument("--demos", type=int, default=100)
     parser.add_argument("--pretrain-epochs", type=int, default=None, help="default: the base run's")
     args = parser.parse_args()

@@ -13,7 +13,6 @@ run's encoder first.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
@@ -23,9 +22,7 @@ import grid  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    grid.common_arguments(parser, name="sample_complexity")
-    parser.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"])
+    parser = grid.experiment_parser(__doc__, name="sample_complexity")
     parser.add_argument("--demos", type=int, nargs="+", default=[10, 25, 50, 100])
     parser.add_argument("--inits", nargs="+", default=["rpt", "scratch"], choices=["rpt", "scratch"])
     args = parser.parse_args()
