@@ -28,6 +28,8 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     for r in report["success_rate"].values():
         assert r["episodes"] == 6 and r["ci95"][0] <= r["rate"] <= r["ci95"][1]
     assert report["eval_seeds"][0] >= 1_000_000 and report["demos"] == 5
+    assert "CPU cores" in report["machine"] and report["command"].startswith("rpt-torchrl pipeline --preset tiny")
+    assert report["total_seconds"] == pytest.approx(sum(t["seconds"] for t in report["timings"].values()), abs=0.5)
     val = report["pretrain"]["validation"]
     assert val["masked_loss"] < val["mean_baseline"]
     for name in ("report.md", "success.png", "pretrain/curves.png", "finetune_rpt/curves.png", "eval_rpt/episode_0000.gif"):
