@@ -173,7 +173,7 @@ def point(run: pathlib.Path, **fields: Any) -> dict[str, Any] | None:
     return {**fields, "successes": result["successes"], "episodes": result["episodes"],
             "success_rate": result["success_rate"], "ci95": result["ci95"], "eval_seeds": result["seeds"],
             "val_bc_loss": (summary.get("validation") or {}).get("bc_loss"),
-            "train_episodes": summary["train_episodes"], "finetune_steps": summary["step"],
+            "train_episodes": result["train_demos"], "finetune_steps": summary["step"],
             "finetune_s": summary["elapsed_s"], "eval_s": result["elapsed_s"]}
 
 

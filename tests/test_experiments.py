@@ -51,9 +51,9 @@ def test_results_list_unmeasured_points(tmp_path):
     (run / "finetune").mkdir()
     (run / "eval" / "results.json").write_text(json.dumps(
         {"successes": 5, "episodes": 50, "success_rate": 0.1, "ci95": [0.04, 0.21], "seeds": [1_000_000, 1_000_049],
-         "elapsed_s": 1.0}))
+         "elapsed_s": 1.0, "train_demos": 25}))
     (run / "finetune" / "summary.json").write_text(json.dumps(
-        {"validation": {"bc_loss": 0.05}, "train_episodes": 25, "step": 100, "elapsed_s": 2.0, "finished": True}))
+        {"validation": {"bc_loss": 0.05}, "step": 100, "elapsed_s": 2.0, "finished": True}))
     done, pending = grid.Job("rpt_25", []), grid.Job("scratch_25", [])
     points = [(done, grid.point(run, init="rpt", demos=25)), (pending, grid.point(tmp_path / "missing", init="s"))]
     rows = grid.write_results(tmp_path / "out", title="t", points=points, columns=["init", "demos"], argv=["x.py"])

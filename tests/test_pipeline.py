@@ -68,7 +68,7 @@ def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
     assert "rpt-torchrl evaluate" in (ran["results"] / "pick" / "table.md").read_text()
     # a rerun finds every point done and trains nothing
     again = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "4")
-    assert "rpt-torchrl finetune" not in again["stdout"]
+    assert not [line for line in again["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl" in line]
 
 
 @pytest.mark.slow
