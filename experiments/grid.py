@@ -185,6 +185,7 @@ def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[J
     ``points`` pairs each point's job with its row; a ``None`` row (not evaluated yet) is
     listed as not measured. Returns the measured rows.
     """
+    argv = [a for a in argv if a != "--report-only"]  # the command that runs the points
     jobs = [*prep, *(job for job, _ in points)]
     missing = [job.name for job, row in points if row is None]
     rows = [row for _, row in points if row is not None]
