@@ -27,7 +27,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-EVAL_SEED = 1_000_000
+from rpt_torchrl.evaluate import EVAL_SEED
+from rpt_torchrl.pipeline import TASK_SEEDS
 
 
 @dataclasses.dataclass
@@ -272,10 +273,6 @@ def base_paths(base: str | os.PathLike) -> dict[str, pathlib.Path]:
         sys.exit(f"--base {base} has no finished pipeline run: run `rpt-torchrl pipeline --preset small "
                  f"--out {base}` first (or pass --base to one).")
     return paths
-
-
-TASK_SEEDS = {"pick": 0, "bin_pick": 100_000, "stack": 200_000, "destack": 300_000}
-"""The pipeline's collection seeds (``rpt_torchrl.pipeline.TASK_SEEDS``)."""
 
 
 def task_data_job(paths: dict[str, pathlib.Path], task: str, *, episodes: int, keep_failures: bool = False,
