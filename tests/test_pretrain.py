@@ -1,6 +1,8 @@
 """Pre-training: the loop, validation, exact resume, errors, the CLI and DistributedDataParallel."""
 
+import datetime
 import os
+import time
 import subprocess
 import sys
 
@@ -112,12 +114,28 @@ def test_cli_pretrain_then_resume(synthetic_encoded, tmp_path):
 # -- DistributedDataParallel --------------------------------------------------------------------
 
 def _ddp_worker(rank, world, init_file, data_dir, out_file, mask):
+    import faulthandler
+    import gc
+
     import torch.distributed as dist
 
+    # a stuck worker prints where it is stuck and exits, which fails the test with a traceback
+    faulthandler.dump_traceback_later(150, exit=True)
+    torch.set_num_threads(1)
+    # a bounded timeout: a lost peer fails the collective in seconds instead of hanging the suite
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world,
+                            timeout=datetime.timedelta(seconds=120))
+    _ddp_first_step(rank, world, data_dir, out_file, mask)
+    # the DDP wrapper (its reducer holds gloo work) must be gone while the group still exists:
+    # freeing it after destroy_process_group hung one run in ten in the frame's teardown
+    gc.collect()
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def _ddp_first_step(rank, world, data_dir, out_file, mask):
     from rpt_torchrl.train.distributed import DistInfo, wrap_ddp
 
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     batch, stats = _union_batch(data_dir)
     half = batch.shape[0] // world
     torch.manual_seed(0)
@@ -129,8 +147,6 @@ def _ddp_worker(rank, world, init_file, data_dir, out_file, mask):
     sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     if rank == 0:
         torch.save({k: p.grad for k, p in net.named_parameters()}, out_file)
-    dist.barrier()
-    dist.destroy_process_group()
 
 
 def _union_batch(data_dir):
@@ -144,8 +160,15 @@ def test_ddp_first_step_gradient_equals_one_process_on_the_union_batch(synthetic
     import torch.multiprocessing as mp
 
     mask = build_model(TINY.replace(latent_dim=16)).sample_mask(4, 6)
-    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), str(synthetic_encoded), str(tmp_path / "g.pt"), mask),
-             nprocs=2, join=True)
+    context = mp.spawn(_ddp_worker, args=(2, str(tmp_path / "init"), str(synthetic_encoded), str(tmp_path / "g.pt"),
+                                          mask), nprocs=2, join=False)
+    deadline = time.monotonic() + 300
+    while not context.join(timeout=5):  # raises as soon as a worker fails
+        if time.monotonic() > deadline:
+            for process in context.processes:
+                process.kill()
+            pytest.fail(f"DDP workers still running after 300 s: exit codes "
+                        f"{[process.exitcode for process in context.processes]}")
     ddp_grads = torch.load(tmp_path / "g.pt")
     batch, stats = _union_batch(synthetic_encoded)
     torch.manual_seed(0)
