@@ -184,7 +184,8 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     if args.init != SCRATCH and overrides:
         raise ValueError("--config sets the architecture of --init scratch only; a pre-trained run brings its own.")
     summary = finetune(args.data, args.out, init=args.init, trainable=parse_trainable(args.trainable),
-                       episodes=args.episodes, model_config=RPTConfig(**overrides) if args.init == SCRATCH else None,
+                       episodes=args.episodes, mask_past=tuple(args.mask_past),
+                       model_config=RPTConfig(**overrides) if args.init == SCRATCH else None,
                        train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
                        progress=not args.quiet)
     val = summary["validation"]
@@ -245,6 +246,9 @@ def _add_training_commands(sub) -> None:
     fine.add_argument("--init", required=True, help="a pre-training run directory, or 'scratch'")
     fine.add_argument("--trainable", default="all", help="all (full), head (linear probe) or K (last K blocks)")
     fine.add_argument("--episodes", type=int, default=None, help="use the first N demonstrations")
+    fine.add_argument("--mask-past", nargs="*", default=[], metavar="MODALITY",
+                      help="modalities hidden behind their mask token at the past context steps, e.g. 'action' "
+                           "against copycat extrapolation (default: none, as RPT)")
     _add_training_arguments(fine, epochs=30, batch_size=64)
     fine.set_defaults(func=_cmd_finetune)
 

@@ -79,6 +79,21 @@ class TestFinetune:
                      "--quiet"]) == 0
         assert load_checkpoint(tmp_path / "r", kind="finetune")["trainable"] == 1
 
+    def test_mask_past_is_kept_by_the_run_and_measured_by_importance(self, synthetic_encoded, pretrained, tmp_path):
+        from rpt_torchrl.cli import main
+        from rpt_torchrl.train.importance import run_importance
+
+        assert main(["finetune", "--data", str(synthetic_encoded), "--init", str(pretrained), "--mask-past", "action",
+                     "--episodes", "6", "--epochs", "1", "--batch-size", "16", "--out", str(tmp_path / "r"),
+                     "--quiet"]) == 0
+        actor, payload = load_actor(tmp_path / "r")
+        assert actor.mask_past == ("action",) and payload["mask_past"] == ["action"]
+        figures = run_importance(tmp_path / "r")
+        assert figures["val_episodes"] == [6]
+        # hidden past actions cannot matter (the current one is masked too): exactly the intact loss
+        assert figures["loss"]["past actions"] == pytest.approx(figures["loss"]["intact"], rel=1e-6)
+        assert figures["loss"]["state"] != pytest.approx(figures["loss"]["intact"], rel=1e-6)
+
 
 @pytest.mark.slow
 def test_collect_encode_finetune_evaluate(tmp_path):

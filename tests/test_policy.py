@@ -44,6 +44,23 @@ class TestActionChunkActor:
         td["context", "action"][:, -2] += 1.0  # a past action does matter
         assert not torch.allclose(actor(td)["vla_action", "chunk"], a)
 
+    def test_mask_past_hides_those_modalities_at_past_steps_only(self):
+        actor = ActionChunkActor(CFG, chunk_size=4, mask_past=("action", "left")).eval()
+        a = actor(context())["vla_action", "chunk"]
+        td = context()
+        td["context", "action"][:, :-1] += 5.0
+        td["context", "latent"][:, :-1, 1] += 5.0  # the left camera of the past steps
+        assert torch.allclose(actor(td)["vla_action", "chunk"], a, atol=1e-5)
+        td["context", "latent"][:, -1, 1] += 1.0  # the current left image is still seen
+        assert not torch.allclose(actor(td)["vla_action", "chunk"], a)
+        td = context()
+        td["context", "state"][:, -2] += 1.0  # so is the past state
+        assert not torch.allclose(actor(td)["vla_action", "chunk"], a)
+
+    def test_mask_past_names_are_checked(self):
+        with pytest.raises(ValueError, match="mask_past names \\['actions'\\]; the modalities are"):
+            ActionChunkActor(CFG, mask_past=("actions",))
+
     def test_padding_before_the_episode_start_is_masked(self):
         actor = ActionChunkActor(CFG, chunk_size=4).eval()
         td = context()

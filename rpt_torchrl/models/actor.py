@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -20,15 +22,27 @@ from rpt_torchrl.models.freeze import Trainable, set_trainable
 from rpt_torchrl.models.sensorimotor import SensorimotorTransformer
 
 
+def past_mask_indices(config: RPTConfig, mask_past: Sequence[str]) -> list[int]:
+    """Token indices of the modalities in ``mask_past`` (names from ``config.modalities``)."""
+    unknown = [m for m in mask_past if m not in config.modalities]
+    if unknown:
+        raise ValueError(f"mask_past names {unknown}; the modalities are {list(config.modalities)}.")
+    return [config.modalities.index(m) for m in mask_past]
+
+
 def current_action_token(net: SensorimotorTransformer, latent: torch.Tensor, state: torch.Tensor,
-                         action: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+                         action: torch.Tensor, valid: torch.Tensor | None = None, *,
+                         mask_past: Sequence[str] = ()) -> torch.Tensor:
     """The trunk's output ``[B, D]`` at the current step's action, which is masked: what to do next.
 
     RPT's fine-tuning reads this token; it is also the sensorimotor feature other agents use
-    (:class:`~rpt_torchrl.models.SensorimotorFeatures`).
+    (:class:`~rpt_torchrl.models.SensorimotorFeatures`). ``mask_past`` modalities are replaced
+    by their mask token at every step before the current one.
     """
     batch, steps = state.shape[:2]
     mask = torch.zeros(batch, steps, net.config.num_modalities, dtype=torch.bool, device=state.device)
+    for index in past_mask_indices(net.config, mask_past):
+        mask[:, :-1, index] = True
     mask[:, -1, -1] = True  # the current action: to be predicted, never seen
     out, _ = net.hidden(latent, state, action, mask, valid)
     return out[:, -1, -1]
@@ -45,6 +59,12 @@ class ActionChunkActor(TensorDictModuleBase):
     standardized actions, de-normalized to absolute joint targets at ``chunk_key``
     ``[*B, chunk_size, action_dim]``.
 
+    With a history of its own actions a cloned policy can fit the demonstrations by
+    extrapolating them and leave the cameras unused (the "copycat" failure; measure it with
+    :func:`~rpt_torchrl.train.importance.permutation_importance`). ``mask_past`` hides chosen
+    modalities at the past steps behind their mask tokens, as pre-training's masking does,
+    so the actor must read the current observation.
+
     Args:
         net: a (pre-trained) :class:`~rpt_torchrl.models.SensorimotorTransformer`, or an
             :class:`~rpt_torchrl.models.RPTConfig` for one trained from scratch (the paper's
@@ -54,6 +74,9 @@ class ActionChunkActor(TensorDictModuleBase):
         chunk_size: actions per prediction (default ``config.chunk_size``, 16 in the paper).
         trainable: ``"all"``, ``"head"`` (linear probe) or ``k`` (last ``k`` blocks + head);
             see :func:`~rpt_torchrl.models.freeze.set_trainable`.
+        mask_past: modalities (names of ``config.modalities``: the cameras, ``"state"``,
+            ``"action"``) replaced by their mask token at every past step; ``()`` (RPT) shows
+            the whole history.
         latent_key, state_key, action_key, valid_key: the context entries.
         chunk_key: where the chunk is written.
 
@@ -74,6 +97,7 @@ class ActionChunkActor(TensorDictModuleBase):
         *,
         chunk_size: int | None = None,
         trainable: Trainable = "all",
+        mask_past: Sequence[str] = (),
         latent_key: NestedKey = CONTEXT_LATENT_KEY,
         state_key: NestedKey = CONTEXT_STATE_KEY,
         action_key: NestedKey = CONTEXT_ACTION_KEY,
@@ -86,6 +110,8 @@ class ActionChunkActor(TensorDictModuleBase):
         self.chunk_size = int(chunk_size or self.config.chunk_size)
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1; got {chunk_size}.")
+        past_mask_indices(self.config, mask_past)  # validates the names
+        self.mask_past = tuple(mask_past)
         self.head = nn.Linear(self.config.hidden_dim, self.chunk_size * self.config.action_dim)
         nn.init.trunc_normal_(self.head.weight, std=self.config.init_std)
         nn.init.zeros_(self.head.bias)
@@ -105,7 +131,7 @@ class ActionChunkActor(TensorDictModuleBase):
     def predict(self, latent: torch.Tensor, state: torch.Tensor, action: torch.Tensor,
                 valid: torch.Tensor | None = None) -> torch.Tensor:
         """Standardized chunk ``[B, chunk, action_dim]`` from a context ``[B, T, …]``."""
-        token = current_action_token(self.net, latent, state, action, valid)
+        token = current_action_token(self.net, latent, state, action, valid, mask_past=self.mask_past)
         return self.head(token).view(state.shape[0], self.chunk_size, self.config.action_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -48,7 +48,8 @@ def demo_split(data: TensorDictBase, episodes: int | None, val_fraction: float) 
 
 
 def build_actor(init: str | os.PathLike, *, latent_dim: int, statistics: dict, trainable: Trainable,
-                model_config: RPTConfig | None, chunk_size: int | None) -> tuple[ActionChunkActor, dict[str, Any]]:
+                model_config: RPTConfig | None, chunk_size: int | None,
+                mask_past: Sequence[str] = ()) -> tuple[ActionChunkActor, dict[str, Any]]:
     """An actor on a pre-trained trunk (``init`` = a pre-training run) or a fresh one (``"scratch"``)."""
     if str(init) == SCRATCH:
         config = (model_config or RPTConfig()).replace(latent_dim=latent_dim)
@@ -63,7 +64,7 @@ def build_actor(init: str | os.PathLike, *, latent_dim: int, statistics: dict, t
             raise ValueError(f"the pre-trained model reads {net.config.latent_dim}-dim latents, the fine-tuning data "
                              f"has {latent_dim}: encode both with the same encoder.")
         origin = {"init": str(pathlib.Path(init).resolve())}
-    return ActionChunkActor(net, chunk_size=chunk_size, trainable=trainable), origin
+    return ActionChunkActor(net, chunk_size=chunk_size, trainable=trainable, mask_past=mask_past), origin
 
 
 def bc_loss(actor: ActionChunkActor) -> BCLoss:
@@ -81,7 +82,7 @@ def load_actor(run: str | os.PathLike) -> tuple[ActionChunkActor, dict[str, Any]
     payload = load_checkpoint(run, kind="finetune")
     config = RPTConfig.from_dict(payload["model_config"])
     actor = ActionChunkActor(SensorimotorTransformer(config), chunk_size=payload["chunk_size"],
-                             trainable=payload["trainable"])
+                             trainable=payload["trainable"], mask_past=payload.get("mask_past", ()))
     actor.load_state_dict(payload["model"])
     return actor.eval(), payload
 
@@ -94,6 +95,7 @@ def finetune(
     trainable: Trainable = "all",
     episodes: int | None = None,
     chunk_size: int | None = None,
+    mask_past: Sequence[str] = (),
     model_config: RPTConfig | None = None,
     train_config: TrainConfig | None = None,
     resume: bool = False,
@@ -114,6 +116,8 @@ def finetune(
         trainable: ``"all"``, ``"head"`` or the number of last blocks to train.
         episodes: use the first ``N`` demonstrations (``None``: all but the validation share).
         chunk_size: actions per prediction (default: the model config's, 16).
+        mask_past: modalities hidden at the past steps of the context (see
+            :class:`~rpt_torchrl.models.ActionChunkActor`); ``()`` (RPT): none.
         model_config: the architecture for ``init="scratch"`` (default :class:`RPTConfig`).
         train_config, resume, stop_after, progress: as in :func:`~rpt_torchrl.train.pretrain`.
     """
@@ -124,7 +128,7 @@ def finetune(
     torch.manual_seed(train_config.seed)
     actor, origin = build_actor(init, latent_dim=data_td.get(LATENT_KEY).shape[-1],
                                 statistics=input_statistics(train_td), trainable=trainable,
-                                model_config=model_config, chunk_size=chunk_size)
+                                model_config=model_config, chunk_size=chunk_size, mask_past=mask_past)
     config = actor.config
     if data_td.get(LATENT_KEY).shape[-2] != len(config.cameras):
         raise ValueError(f"the data has {data_td.get(LATENT_KEY).shape[-2]} cameras, the model {config.cameras}.")
@@ -160,11 +164,14 @@ def finetune(
     trainable_params = [(name, p) for name, p in actor.named_parameters() if p.requires_grad]
     identity = {"model_config": config.to_dict(), "train_config": train_config.to_dict(), "data": data_info["paths"],
                 "init": origin["init"], "trainable": str(trainable), "episodes": episodes, "chunk_size": actor.chunk_size}
+    if actor.mask_past:  # absent when empty: runs from before the option resume unchanged
+        identity["mask_past"] = list(actor.mask_past)
     summary = fit(
         kind="finetune", loss_module=loss, named_parameters=trainable_params, sample=sample,
         steps_per_epoch=steps_per_epoch(n, train_config.batch_size), config=train_config, out=out,
         identity=identity, model_state=actor.state_dict, load_model_state=actor.load_state_dict,
         extra={"model_config": config.to_dict(), "chunk_size": actor.chunk_size, "trainable": trainable,
+               "mask_past": list(actor.mask_past),
                "init": origin["init"], "data": data_info, "encoder": data_info["encoder"],
                "demos": {"train": train_ids.tolist(), "val": val_ids.tolist()}},
         validate=validate if val_windows is not None else None, plot=plot, resume=resume,
