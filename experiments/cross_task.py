@@ -66,7 +66,7 @@ def main() -> None:
                                                               grid.masking_settings(paths["pretrain"]).items())]))
         steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=start, run=run, task=args.task,
                                      episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
-                                     temporal_ensemble=args.temporal_ensemble,
+                                     **grid.policy_settings(args),
                                      config=trunk if init == "scratch" else ())
         jobs.append(grid.Job(init, steps))
         keys.append((label, run))

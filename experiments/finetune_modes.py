@@ -33,11 +33,11 @@ def main() -> None:
         run = work / f"trainable_{mode}"
         grid.reuse_pipeline_run(run, paths, init="rpt", task=args.task, demos=args.demos, epochs=args.epochs,
                                 eval_episodes=args.eval_episodes, trainable=mode,
-                                temporal_ensemble=args.temporal_ensemble)
+                                **grid.policy_settings(args))
         jobs.append(grid.Job(f"trainable_{mode}", grid.finetune_steps(
             data=[paths["encoded"] / args.task], init=paths["pretrain"], run=run, task=args.task,
             episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes, trainable=mode,
-            temporal_ensemble=args.temporal_ensemble)))
+            **grid.policy_settings(args))))
         keys.append((mode, run))
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
                   report_only=args.report_only)

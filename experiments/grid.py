@@ -82,6 +82,8 @@ def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--temporal-ensemble", type=float, default=None, metavar="DECAY",
                         help="evaluate with temporal ensembling (default: as the base run; 0: open-loop chunks)")
+    parser.add_argument("--mask-past", nargs="*", default=None, metavar="MODALITY",
+                        help="modalities the actors see at the current step only (default: as the base run)")
     parser.add_argument("--parallel", type=int, default=2, help="jobs at once (one torch thread each)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     parser.add_argument("--report-only", action="store_true",
@@ -90,7 +92,8 @@ def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
 
 def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike, run: pathlib.Path, task: str,
                    episodes: int, epochs: int, eval_episodes: int, trainable: str = "all",
-                   config: Sequence[str] = (), workers: int = 1, temporal_ensemble: float | None = None) -> list[Step]:
+                   config: Sequence[str] = (), workers: int = 1, temporal_ensemble: float | None = None,
+                   mask_past: Sequence[str] = ()) -> list[Step]:
     """Fine-tune (resuming a stopped run) then evaluate on ``eval_episodes`` unseen layouts."""
     checkpoint = run / "finetune" / "checkpoint.pt"
     fine = ["rpt-torchrl", "finetune", "--data", *map(str, data), "--init", str(init), "--episodes", str(episodes),
@@ -98,6 +101,8 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
             "--quiet"]
     if config:
         fine += ["--config", *config]
+    if mask_past:
+        fine += ["--mask-past", *mask_past]
     if checkpoint.exists():
         fine.append("--resume")
     evaluate = ["rpt-torchrl", "evaluate", "--policy", str(run / "finetune"), "--task", task, "--episodes",
@@ -253,7 +258,7 @@ def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[
 
 
 def resolve_defaults(args: argparse.Namespace) -> dict[str, pathlib.Path]:
-    """The base run's paths; ``--epochs`` and ``--temporal-ensemble`` default to the base run's."""
+    """The base run's paths; ``--epochs``, ``--temporal-ensemble``, ``--mask-past`` default to the base run's."""
     paths = base_paths(args.base)
     report = json.loads((paths["base"] / "report.json").read_text()) if (paths["base"] / "report.json").exists() else {}
     settings = report.get("preset_settings", {})
@@ -261,7 +266,14 @@ def resolve_defaults(args: argparse.Namespace) -> dict[str, pathlib.Path]:
         args.epochs = settings.get("finetune_epochs", 12)
     if args.temporal_ensemble is None:
         args.temporal_ensemble = settings.get("temporal_ensemble")
+    if args.mask_past is None:
+        args.mask_past = list(settings.get("mask_past", ()))
     return paths
+
+
+def policy_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """How every point's actor is fine-tuned and executed, beyond its own variable."""
+    return {"temporal_ensemble": args.temporal_ensemble, "mask_past": tuple(args.mask_past)}
 
 
 def base_paths(base: str | os.PathLike) -> dict[str, pathlib.Path]:
@@ -302,7 +314,7 @@ def trunk_overrides(pretrain: pathlib.Path) -> list[str]:
 
 def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, init: str, task: str, demos: int,
                        epochs: int, eval_episodes: int, trainable: str = "all",
-                       temporal_ensemble: float | None = None) -> bool:
+                       temporal_ensemble: float | None = None, mask_past: Sequence[str] = ()) -> bool:
     """Links the pipeline's own fine-tuning + evaluation as this point when they are the same run.
 
     Same init, task, demonstrations, epochs, full fine-tuning and evaluation (episodes,
@@ -314,7 +326,8 @@ def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, ini
     r = json.loads(report.read_text())
     settings = r["preset_settings"]
     if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"],
-            settings.get("temporal_ensemble") or None) != (task, demos, epochs, eval_episodes, temporal_ensemble or None):
+            settings.get("temporal_ensemble") or None, tuple(settings.get("mask_past", ()))) != \
+            (task, demos, epochs, eval_episodes, temporal_ensemble or None, tuple(mask_past)):
         return False
     run.mkdir(parents=True)
     (run / "finetune").symlink_to((paths["base"] / f"finetune_{init}").resolve(), target_is_directory=True)

@@ -55,14 +55,14 @@ def main() -> None:
         if is_base:
             init = paths["pretrain"]
             grid.reuse_pipeline_run(run, paths, init="rpt", task=args.task, demos=args.demos, epochs=args.epochs,
-                                    eval_episodes=args.eval_episodes, temporal_ensemble=args.temporal_ensemble)
+                                    eval_episodes=args.eval_episodes, **grid.policy_settings(args))
         else:
             init = run / "pretrain"
             config = [f"{k}={v}" for k, v in {**{k: base_config[k] for k in base_config}, **changes}.items()]
             steps.append(grid.pretrain_step(data=pretrain_data, run=init, epochs=pre_epochs, config=config))
         steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=init, run=run, task=args.task,
                                      episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
-                                     temporal_ensemble=args.temporal_ensemble)
+                                     **grid.policy_settings(args))
         jobs.append(grid.Job(name, steps))
         keys.append((variant, run, init, is_base))
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,

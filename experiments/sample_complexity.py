@@ -39,11 +39,11 @@ def main() -> None:
             run = work / f"{init}_{demos}"
             epochs = grid.scaled_epochs(args.epochs, demos, max(args.demos))
             grid.reuse_pipeline_run(run, paths, init=init, task=args.task, demos=demos, epochs=epochs,
-                                    eval_episodes=args.eval_episodes, temporal_ensemble=args.temporal_ensemble)
+                                    eval_episodes=args.eval_episodes, **grid.policy_settings(args))
             jobs.append(grid.Job(f"{init}_{demos}", grid.finetune_steps(
                 data=data, init=paths["pretrain"] if init == "rpt" else "scratch", run=run, task=args.task,
                 episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes,
-                temporal_ensemble=args.temporal_ensemble,
+                **grid.policy_settings(args),
                 config=scratch_config if init == "scratch" else ())))
             keys.append((init, demos, run))
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,

@@ -40,6 +40,8 @@ class Preset:
         workers: collection and evaluation processes.
         temporal_ensemble: evaluate with ACT's temporal ensembling (query every step, this
             decay ``m``) instead of executing each 16-action chunk open loop; ``None``: open loop.
+        mask_past: modalities both fine-tuned actors (RPT and scratch) see only at the current
+            step (:class:`~rpt_torchrl.models.ActionChunkActor`); ``()``: the whole history.
     """
 
     name: str
@@ -54,6 +56,7 @@ class Preset:
     eval_episodes: int
     workers: int = 2
     temporal_ensemble: float | None = None
+    mask_past: tuple[str, ...] = ()
 
 
 PRESETS = {
@@ -158,7 +161,7 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     finetuned = {}
     for name, init in (("rpt", out / "pretrain"), ("scratch", "scratch")):
         finetuned[name] = stage(f"finetune {name}", lambda init=init, name=name: finetune(
-            out / "encoded" / task, out / f"finetune_{name}", init=init, episodes=p.demos,
+            out / "encoded" / task, out / f"finetune_{name}", init=init, episodes=p.demos, mask_past=p.mask_past,
             model_config=model if init == "scratch" else None, train_config=ft_train, resume=True,
             progress=progress))
 

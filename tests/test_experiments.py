@@ -64,3 +64,28 @@ def test_results_list_unmeasured_points(tmp_path):
     assert json.loads((tmp_path / "out" / "table.json").read_text())["not_measured"] == ["scratch_25"]
     grid.plot_rates(tmp_path / "out" / "p.png", {"rpt": ([25], rows)}, xlabel="demos", title="t")
     assert (tmp_path / "out" / "p.png").stat().st_size > 0
+
+
+def test_finetune_steps_pass_the_policy_settings(tmp_path):
+    fine, evaluate = grid.finetune_steps(data=["d"], init="scratch", run=tmp_path / "r", task="pick", episodes=5,
+                                         epochs=3, eval_episodes=50, temporal_ensemble=0.01,
+                                         mask_past=("action", "state"))
+    assert fine.argv[fine.argv.index("--mask-past") + 1:][:2] == ["action", "state"]
+    assert evaluate.argv[evaluate.argv.index("--temporal-ensemble") + 1] == "0.01"
+    plain, _ = grid.finetune_steps(data=["d"], init="scratch", run=tmp_path / "r", task="pick", episodes=5,
+                                   epochs=3, eval_episodes=50)
+    assert "--mask-past" not in plain.argv
+
+
+def test_a_pipeline_point_is_reused_only_with_the_same_settings(tmp_path):
+    base = tmp_path / "base"
+    for name in ("finetune_rpt", "eval_rpt"):
+        (base / name).mkdir(parents=True)
+    settings = {"demos": 10, "finetune_epochs": 4, "eval_episodes": 50, "temporal_ensemble": 0.01,
+                "mask_past": ["action"]}
+    (base / "report.json").write_text(json.dumps({"task": "pick", "preset_settings": settings}))
+    paths = {"base": base}
+    same = dict(init="rpt", task="pick", demos=10, epochs=4, eval_episodes=50, temporal_ensemble=0.01)
+    assert not grid.reuse_pipeline_run(tmp_path / "a", paths, **same)  # the base masked past actions
+    assert grid.reuse_pipeline_run(tmp_path / "b", paths, **same, mask_past=("action",))
+    assert (tmp_path / "b" / "finetune").resolve() == (base / "finetune_rpt").resolve()
