@@ -179,6 +179,10 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
                 out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest,
                 workers=p.workers, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
 
+    from rpt_torchrl.train.importance import run_importance
+
+    # whether each actor reads its cameras or extrapolates its history (held-out BC loss, inputs swapped)
+    importance = {n: run_importance(out / f"finetune_{n}")["loss"] for n in finetuned}
     report = {
         "preset": preset, "task": task, "demos": p.demos, "pretrain_tasks": list(PRETRAIN_TASKS),
         "pretrain_episodes": {t: episodes[t] for t in PRETRAIN_TASKS}, "encoder": spec,
@@ -186,7 +190,7 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
                              "episodes": r["episodes"]} for n, r in results.items()},
         "eval_seeds": results["rpt"]["seeds"], "train_seed": seed,
         "pretrain": _summary(out / "pretrain"), "finetune": {n: _summary(out / f"finetune_{n}") for n in finetuned},
-        "timings": timings, "total_seconds": round(sum(t["seconds"] for t in timings.values()), 1),
+        "input_importance": importance, "timings": timings, "total_seconds": round(sum(t["seconds"] for t in timings.values()), 1),
         "preset_settings": dataclasses.asdict(p), "machine": machine_description(),
         "command": f"rpt-torchrl pipeline --preset {preset} --task {task} --out {out}"
                    + (f" --encoder {encoder}" if encoder else "") + (f" --seed {seed}" if seed else ""),
@@ -252,6 +256,14 @@ def _markdown(report: dict[str, Any]) -> str:
     if val:
         lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
                      "predicting the mean")
+    if report["preset_settings"].get("mask_past"):
+        lines.append(f"- the actors see {', '.join(report['preset_settings']['mask_past'])} at the current step only")
+    importance = report.get("input_importance") or {}
+    if importance:
+        inputs = list(next(iter(importance.values())))
+        lines += ["", "Held-out BC loss with one input swapped between samples (equal to `intact`: the input is "
+                  "not used):", "", "| policy | " + " | ".join(inputs) + " |", "| --- |" + " --- |" * len(inputs)]
+        lines += [f"| {n} | " + " | ".join(f"{v[i]:.4f}" for i in inputs) + " |" for n, v in importance.items()]
     lines += ["", "| stage | seconds | skipped on this run |", "| --- | --- | --- |"]
     lines += [f"| {k} | {v['seconds']:.0f} | {'yes' if v['skipped'] else ''} |" for k, v in report["timings"].items()]
     if report["preset"] == "tiny":

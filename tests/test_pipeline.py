@@ -32,6 +32,11 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     assert report["total_seconds"] == pytest.approx(sum(t["seconds"] for t in report["timings"].values()), abs=0.5)
     val = report["pretrain"]["validation"]
     assert val["masked_loss"] < val["mean_baseline"]
+    for name in ("rpt", "scratch"):
+        importance = report["input_importance"][name]
+        assert importance["intact"] == pytest.approx(report["finetune"][name]["validation"]["bc_loss"], rel=1e-4)
+        assert set(importance) >= {"camera hand", "camera left", "camera right", "state", "past actions"}
+    assert "Held-out BC loss with one input swapped" in (out / "report.md").read_text()
     for name in ("report.md", "success.png", "pretrain/curves.png", "finetune_rpt/curves.png", "eval_rpt/episode_0000.gif"):
         assert (out / name).exists(), name
     capsys.readouterr()
