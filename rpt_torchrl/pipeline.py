@@ -116,12 +116,15 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     timings_file = out / "timings.json"
     earlier = json.loads(timings_file.read_text()) if timings_file.exists() else {}
 
-    def stage(name: str, fn: Callable[[], Any], skip: bool = False) -> Any:
+    def stage(name: str, fn: Callable[[], Any], skip: bool = False, done: pathlib.Path | None = None) -> Any:
+        """Runs ``fn`` unless ``skip``; ``done``: a file whose presence means ``fn`` will only
+        check its finished output (it is still called, to refuse other settings)."""
+        found_done = skip or (done is not None and done.exists() and name in earlier)
         start = time.perf_counter()
         result = None if skip else fn()
         seconds = round(time.perf_counter() - start, 1)
-        # A skipped stage keeps the time it took when it ran.
-        timings[name] = {**earlier.get(name, {"seconds": seconds}), "skipped": True} if skip else \
+        # A stage found done keeps the time it took when it ran.
+        timings[name] = {**earlier.get(name, {"seconds": seconds}), "skipped": True} if found_done else \
             {"seconds": seconds, "skipped": False}
         write_json_atomic(timings_file, {**earlier, **timings})
         echo(f"{name}: {'already done' if skip else 'done'} ({seconds:.0f} s)")
@@ -150,20 +153,22 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     else:
         spec = encoder
     for t in tasks:
-        stage(f"encode {t}", lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress))
+        stage(f"encode {t}", lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress),
+              done=out / "encoded" / t / "meta.json")
 
     model = RPTConfig(**p.model)
     train = TrainConfig(epochs=p.pretrain_epochs, batch_size=p.batch_size, warmup_epochs=p.pretrain_epochs / 6,
                         seed=seed)
-    pre = stage("pretrain", lambda: pretrain([out / "encoded" / t for t in PRETRAIN_TASKS], out / "pretrain",
-                                             model_config=model, train_config=train, resume=True, progress=progress))
+    stage("pretrain", lambda: pretrain([out / "encoded" / t for t in PRETRAIN_TASKS], out / "pretrain",
+                                       model_config=model, train_config=train, resume=True, progress=progress),
+          done=_finished(out / "pretrain"))
     ft_train = dataclasses.replace(train, epochs=p.finetune_epochs, warmup_epochs=p.finetune_epochs / 6)
     finetuned = {}
     for name, init in (("rpt", out / "pretrain"), ("scratch", "scratch")):
         finetuned[name] = stage(f"finetune {name}", lambda init=init, name=name: finetune(
             out / "encoded" / task, out / f"finetune_{name}", init=init, episodes=p.demos, mask_past=p.mask_past,
             model_config=model if init == "scratch" else None, train_config=ft_train, resume=True,
-            progress=progress))
+            progress=progress), done=_finished(out / f"finetune_{name}"))
 
     results = {}
     for name in ("rpt", "scratch"):
@@ -211,6 +216,12 @@ def machine_description() -> str:
     accelerator = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     return (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, {accelerator}, "
             f"Python {platform.python_version()}, torch {torch.__version__}")
+
+
+def _finished(run: pathlib.Path) -> pathlib.Path | None:
+    """The run's summary file if the run finished (``None`` otherwise): a resumed stage's marker."""
+    summary = run / "summary.json"
+    return summary if summary.exists() and json.loads(summary.read_text()).get("finished") else None
 
 
 def _summary(run: pathlib.Path) -> dict[str, Any]:

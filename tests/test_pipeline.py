@@ -44,7 +44,9 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
     again = json.loads((out / "report.json").read_text())
     assert again["success_rate"] == report["success_rate"]
-    assert all(again["timings"][s]["skipped"] for s in ("collect pick", "vision (MAE)", "evaluate rpt"))
+    assert all(again["timings"][s]["skipped"] for s in ("collect pick", "vision (MAE)", "encode pick", "pretrain",
+                                                      "finetune rpt", "evaluate rpt"))
+    assert again["total_seconds"] == pytest.approx(report["total_seconds"], rel=0.05)  # earlier times kept
     # the same --out with other settings is refused
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--seed", "1", "--quiet"]) == 2
 
