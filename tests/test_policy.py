@@ -60,6 +60,7 @@ class TestActionChunkActor:
     def test_mask_past_names_are_checked(self):
         with pytest.raises(ValueError, match="mask_past names \\['actions'\\]; the modalities are"):
             ActionChunkActor(CFG, mask_past=("actions",))
+        assert ActionChunkActor(CFG, mask_past="action").mask_past == ("action",)
 
     def test_padding_before_the_episode_start_is_masked(self):
         actor = ActionChunkActor(CFG, chunk_size=4).eval()

@@ -110,6 +110,8 @@ class ActionChunkActor(TensorDictModuleBase):
         self.chunk_size = int(chunk_size or self.config.chunk_size)
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1; got {chunk_size}.")
+        if isinstance(mask_past, str):  # one modality named alone, not its characters
+            mask_past = (mask_past,)
         past_mask_indices(self.config, mask_past)  # validates the names
         self.mask_past = tuple(mask_past)
         self.head = nn.Linear(self.config.hidden_dim, self.chunk_size * self.config.action_dim)
