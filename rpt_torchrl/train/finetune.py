@@ -19,7 +19,7 @@ from rpt_torchrl.models.freeze import Trainable
 from rpt_torchrl.train.checkpoint import load_checkpoint
 from rpt_torchrl.train.loop import TrainConfig, fit
 from rpt_torchrl.train.pretrain import input_statistics, load_encoded, load_pretrained
-from rpt_torchrl.train.windows import context_windows, select_episodes, steps_per_epoch
+from rpt_torchrl.train.windows import context_windows, episode_windows, select_episodes, steps_per_epoch
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,17 @@ def bc_loss(actor: ActionChunkActor) -> BCLoss:
         loss = BCLoss(actor, loss_function=StandardizedSquaredError(actor.net.tokenizer.action_norm.std))
     loss.set_keys(action=CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
     return loss
+
+
+@torch.no_grad()
+def mean_loss(loss_module: torch.nn.Module, windows: TensorDictBase, *, batch_size: int = 256,
+              loss_key: str = "loss_bc") -> float:
+    """The loss averaged over every window (in batches of ``batch_size``; the windows are not modified)."""
+    total = 0.0
+    for start in range(0, windows.shape[0], batch_size):
+        batch = windows[start:start + batch_size].clone()
+        total += float(loss_module(batch)[loss_key]) * batch.shape[0]
+    return total / windows.shape[0]
 
 
 def load_actor(run: str | os.PathLike) -> tuple[ActionChunkActor, dict[str, Any]]:
@@ -140,18 +151,10 @@ def finetune(
         return context_windows(train_td, torch.randint(n, (train_config.batch_size,)), context=context,
                                chunk=actor.chunk_size)
 
-    val_windows = None
-    if len(val_ids):
-        val_td = select_episodes(data_td, val_ids)
-        val_windows = context_windows(val_td, torch.arange(val_td.shape[0]), context=context, chunk=actor.chunk_size)
+    val_windows = episode_windows(data_td, val_ids, context=context, chunk=actor.chunk_size) if len(val_ids) else None
 
     def validate() -> dict[str, float]:
-        total, count = 0.0, 0
-        for start in range(0, val_windows.shape[0], 256):
-            batch = val_windows[start:start + 256]
-            total += float(loss(batch.clone())["loss_bc"]) * batch.shape[0]
-            count += batch.shape[0]
-        return {"bc_loss": total / count}
+        return {"bc_loss": mean_loss(loss, val_windows)}
 
     def plot(history: dict[str, Any], run: pathlib.Path) -> None:
         from rpt_torchrl.viz import plot_curves, smoothed

@@ -17,6 +17,7 @@ from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
 from rpt_torchrl.keys import CONTEXT_ACTION_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY
+from rpt_torchrl.train.finetune import mean_loss as finetune_mean_loss
 
 
 @torch.no_grad()
@@ -75,11 +76,7 @@ def permutation_importance(
     perm = torch.randperm(n, generator=generator)
 
     def mean_loss(td: TensorDictBase) -> float:
-        total = 0.0
-        for start in range(0, n, batch_size):
-            batch = td[start : start + batch_size].clone()
-            total += float(loss_module(batch)[loss_key]) * batch.shape[0]
-        return total / n
+        return finetune_mean_loss(loss_module, td, batch_size=batch_size, loss_key=loss_key)
 
     def swapped(key, value: torch.Tensor) -> TensorDictBase:
         return windows.clone().set(key, value)
@@ -108,15 +105,13 @@ def run_importance(run: str | os.PathLike, *, seed: int = 0) -> dict[str, Any]:
     """
     from rpt_torchrl.train.finetune import bc_loss, load_actor
     from rpt_torchrl.train.pretrain import load_encoded
-    from rpt_torchrl.train.windows import context_windows, select_episodes
+    from rpt_torchrl.train.windows import episode_windows
 
     actor, payload = load_actor(run)
     val_ids = torch.as_tensor(payload["demos"]["val"], dtype=torch.long)
     if not len(val_ids):
         raise ValueError(f"{run} was fine-tuned without validation episodes: there is nothing held out to probe.")
     data, _ = load_encoded(payload["data"]["paths"])
-    val = select_episodes(data, val_ids)
-    windows = context_windows(val, torch.arange(val.shape[0]), context=actor.config.context_length,
-                              chunk=actor.chunk_size)
+    windows = episode_windows(data, val_ids, context=actor.config.context_length, chunk=actor.chunk_size)
     figures = permutation_importance(bc_loss(actor), windows, cameras=actor.config.cameras, seed=seed)
     return {"run": str(run), "val_episodes": val_ids.tolist(), "num_windows": windows.shape[0], "loss": figures}

@@ -84,6 +84,15 @@ def tiled_windows(data: TensorDictBase, length: int, *, stride: int | None = Non
     return data[index.flatten()].reshape(len(starts), length)
 
 
+def episode_windows(data: TensorDictBase, ids: torch.Tensor, *, context: int, chunk: int) -> TensorDictBase:
+    """Every fine-tuning sample of the given episodes (:func:`context_windows` ending at each of their steps).
+
+    The held-out set of a fine-tuning run: its validation loss and input importance both read it.
+    """
+    episodes = select_episodes(data, ids)
+    return context_windows(episodes, torch.arange(episodes.shape[0]), context=context, chunk=chunk)
+
+
 def steps_per_epoch(windows: int, batch_size: int) -> int:
     return max(1, math.ceil(windows / batch_size))
 
