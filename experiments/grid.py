@@ -167,15 +167,17 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
         raise RuntimeError("some experiment jobs failed:\n" + "\n".join(failures))
 
 
-def point(run: pathlib.Path, **fields: Any) -> dict[str, Any] | None:
-    """One table row: ``fields`` plus the evaluation and fine-tuning figures of ``run``.
+def point(run: pathlib.Path, *, eval_dir: str = "eval", finetune_dir: str = "finetune",
+          **fields: Any) -> dict[str, Any] | None:
+    """One table row: ``fields`` plus the evaluation and fine-tuning figures of ``run``
+    (``run/eval_dir``, ``run/finetune_dir``; a pipeline run's are ``eval_scratch``, ``finetune_scratch``).
 
     ``None`` while the point is not evaluated yet (the table lists it as not measured).
     """
-    if not (run / "eval" / "results.json").exists():
+    if not (run / eval_dir / "results.json").exists():
         return None
-    result = json.loads((run / "eval" / "results.json").read_text())
-    summary = json.loads((run / "finetune" / "summary.json").read_text())
+    result = json.loads((run / eval_dir / "results.json").read_text())
+    summary = json.loads((run / finetune_dir / "summary.json").read_text())
     return {**fields, "successes": result["successes"], "episodes": result["episodes"],
             "success_rate": result["success_rate"], "ci95": result["ci95"], "eval_seeds": result["seeds"],
             "val_bc_loss": (summary.get("validation") or {}).get("bc_loss"),

@@ -81,6 +81,7 @@ def _cmd_pretrain_vision(args: argparse.Namespace) -> int:
         arch=args.arch, image_size=args.image_size, patch_size=args.patch_size,
         depth=None if args.depth == 0 else args.depth, steps=args.steps, batch_size=args.batch_size,
         lr=args.lr, seed=args.seed, threads=args.threads, save_every=args.save_every,
+        mask_ratio=args.mask_ratio, norm_pix_loss=not args.no_norm_pix_loss,
     )
     result = pretrain_mae(args.data, args.out, config, progress=not args.quiet)
     losses = result["losses"]
@@ -122,6 +123,9 @@ def _add_vision_commands(sub) -> None:
     pre.add_argument("--batch-size", type=int, default=d.batch_size)
     pre.add_argument("--lr", type=float, default=d.lr, help="peak AdamW learning rate (warmup, then cosine)")
     pre.add_argument("--seed", type=int, default=d.seed)
+    pre.add_argument("--mask-ratio", type=float, default=d.mask_ratio, help="hidden fraction of patches")
+    pre.add_argument("--no-norm-pix-loss", action="store_true",
+                     help="reconstruct absolute pixels, not per-patch normalized ones")
     pre.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 is faster on a busy 2-core box)")
     pre.add_argument("--save-every", type=int, default=None, help="also write the encoder every N steps")
     pre.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -141,7 +141,7 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
 
     if encoder is None:
         mae = MAEConfig(**{**p.mae, "seed": seed})
-        settings = {"mae": dataclasses.asdict(mae), "data": [str(out / "data" / t) for t in PRETRAIN_TASKS]}
+        settings = {"mae": _mae_settings(mae), "data": [str(out / "data" / t) for t in PRETRAIN_TASKS]}
         spec = str(out / "vision" / "encoder.pt")
         guard = out / "vision" / "stage.json"
         if not _stage_guard(guard, settings):
@@ -216,6 +216,16 @@ def machine_description() -> str:
     accelerator = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     return (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, {accelerator}, "
             f"Python {platform.python_version()}, torch {torch.__version__}")
+
+
+_MAE_FIELDS_ADDED_LATER = {"norm_pix_loss": True}
+"""MAEConfig fields newer than some finished runs, with the value those runs used."""
+
+
+def _mae_settings(mae) -> dict[str, Any]:
+    """The MAE stage's identity; later fields left out at their earlier value, so older runs still resume."""
+    fields = dataclasses.asdict(mae)
+    return {k: v for k, v in fields.items() if k not in _MAE_FIELDS_ADDED_LATER or v != _MAE_FIELDS_ADDED_LATER[k]}
 
 
 def _finished(run: pathlib.Path) -> pathlib.Path | None:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from rpt_torchrl.cli import main
 
@@ -94,3 +95,26 @@ def test_pretrain_variant_and_finetune_mode_experiments_on_the_tiny_run(tiny_run
     modes = _experiment("finetune_modes.py", tiny_run, tmp_path / "modes", "--modes", "head", "1", "--demos", "3")
     rows = json.loads((modes["results"] / "pick" / "table.json").read_text())["rows"]
     assert [r["mode"] for r in rows] == ["linear probe", "last 1 block(s)"]
+
+
+@pytest.mark.slow
+def test_privileged_position_diagnostic_on_the_tiny_run(tiny_run, tmp_path):
+    ran = _experiment("privileged_position.py", tiny_run, tmp_path, "--camera", "right", "--demos", "3")
+    rows = json.loads((ran["results"] / "pick" / "table.json").read_text())["rows"]
+    assert [(r["actor"], r["demos"]) for r in rows] == [("scratch, vision only", 5),
+                                                        ("scratch, true position in `right`", 3)]
+    assert rows[1]["episodes"] == 2 and rows[1]["train_episodes"] == 3
+    # the right camera's slot holds the standardized target position, the other cameras are untouched
+    from tensordict import TensorDict
+
+    sys.path.insert(0, str(EXPERIMENTS))
+    from privileged_position import target_position
+
+    encoded = ran["work"] / "pick" / "encoded" / "pick"
+    latents = TensorDict.load_memmap(encoded / "data-0").get(("observation", "latent"))
+    original = TensorDict.load_memmap(tiny_run / "encoded" / "pick" / "data-0").get(("observation", "latent"))
+    raw = TensorDict.load_memmap(tiny_run / "data" / "pick" / "data-0")
+    statistics = torch.load(ran["work"] / "pick" / "position_statistics.pt")
+    expected = (target_position(raw) - statistics[0]) / statistics[1]
+    assert torch.allclose(latents[:, 2, :3], expected[:, 0:1].expand(-1, 3), atol=1e-5)
+    assert torch.equal(latents[:, :2], original[:, :2])

@@ -276,9 +276,27 @@ class TestMAE:
             losses.append(loss.item())
         assert sum(losses[-5:]) / 5 < 0.9 * sum(losses[:5]) / 5
 
+    def test_absolute_pixel_targets(self):
+        torch.manual_seed(0)
+        x = torch.randn(2, 3, 32, 32)
+        normalized = MAE(tiny_encoder(), decoder_dim=16, decoder_depth=1, decoder_heads=2)
+        absolute = MAE(tiny_encoder(), decoder_dim=16, decoder_depth=1, decoder_heads=2, norm_pix_loss=False)
+        absolute.load_state_dict(normalized.state_dict())
+        g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+        loss_n, pred_n, mask = normalized(x, generator=g1)
+        loss_a, pred_a, _ = absolute(x, generator=g2)
+        torch.testing.assert_close(pred_n, pred_a)  # same model, same masks: only the target differs
+        expected = (((pred_a - absolute.patchify(x)) ** 2).mean(-1) * mask).sum() / mask.sum()
+        torch.testing.assert_close(loss_a, expected)
+        assert not torch.isclose(loss_a, loss_n)
+
+    def test_config_is_validated(self):
+        with pytest.raises(ValueError, match="mask_ratio"):
+            MAEConfig(mask_ratio=1.0)
+
     def test_pretrain_writes_a_loadable_encoder_and_a_curve(self, pick_dataset, tmp_path):
         config = MAEConfig(arch="vit_tiny", depth=1, image_size=32, patch_size=8, steps=4, batch_size=8,
-                           decoder_dim=32, decoder_depth=1)
+                           decoder_dim=32, decoder_depth=1, norm_pix_loss=False, mask_ratio=0.5)
         result = pretrain_mae([pick_dataset], tmp_path / "enc.pt", config, progress=False)
         assert len(result["losses"]) == 4 and all(torch.isfinite(torch.tensor(result["losses"])))
         assert result["loss_png"].exists() and result["loss_png"].read_bytes()[:4] == b"\x89PNG"
@@ -286,6 +304,7 @@ class TestMAE:
         assert encoder.arch.depth == 1 and encoder.embed_dim == 192
         assert identity["source"]["datasets"][0]["cameras"] == list(CAMERAS)
         assert identity["source"]["steps_done"] == 4 and "final_loss" in identity["source"]
+        assert identity["source"]["config"]["norm_pix_loss"] is False and identity["source"]["config"]["mask_ratio"] == 0.5
 
 
 class TestLatentVisionTransform:
@@ -487,8 +506,10 @@ class TestCLI:
         enc = tmp_path / "enc.pt"
         assert main(["pretrain-vision", "--data", str(pick_dataset), "--out", str(enc), "--arch", "vit_tiny",
                      "--depth", "1", "--image-size", "32", "--patch-size", "8", "--steps", "3", "--batch-size", "4",
-                     "--quiet"]) == 0
+                     "--mask-ratio", "0.6", "--no-norm-pix-loss", "--quiet"]) == 0
         assert enc.exists() and enc.with_suffix(".loss.png").exists()
+        recorded = load_encoder(str(enc))[1]["source"]["config"]
+        assert recorded["mask_ratio"] == 0.6 and recorded["norm_pix_loss"] is False
         assert "3 steps of 4 frames" in capsys.readouterr().out
         out = tmp_path / "encoded"
         assert main(["encode", "--data", str(pick_dataset), "--encoder", str(enc), "--out", str(out), "--quiet"]) == 0

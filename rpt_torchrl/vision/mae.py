@@ -164,6 +164,9 @@ class MAEConfig:
         weight_decay: AdamW weight decay.
         warmup_steps: linear warmup steps (``None``: 5% of ``steps``).
         mask_ratio: hidden fraction of patches.
+        norm_pix_loss: targets are per-patch normalized pixels (MAE's best setting on ImageNet);
+            ``False`` keeps absolute colour in the target, which on this scene's 64 px frames
+            made the latents hold the red cube's position better (``results/README.md``).
         decoder_dim: decoder width.
         decoder_depth: decoder blocks.
         decoder_heads: decoder heads.
@@ -184,6 +187,7 @@ class MAEConfig:
     weight_decay: float = 0.05
     warmup_steps: int | None = None
     mask_ratio: float = 0.75
+    norm_pix_loss: bool = True
     decoder_dim: int = 128
     decoder_depth: int = 2
     decoder_heads: int = 4
@@ -201,6 +205,8 @@ class MAEConfig:
             raise ValueError(f"depth must be a positive int or None (the arch's depth); got {self.depth!r}.")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0; got {self.lr}.")
+        if not 0.0 < self.mask_ratio < 1.0:
+            raise ValueError(f"mask_ratio must be in (0, 1); got {self.mask_ratio}.")
 
     def build_encoder(self) -> ViTEncoder:
         """A freshly initialised encoder of this config's shape (seeded by ``seed``)."""
@@ -371,7 +377,7 @@ def pretrain_mae(
     frames = FrameSampler(paths, generator=generator)
     encoder = config.build_encoder()
     model = MAE(encoder, decoder_dim=config.decoder_dim, decoder_depth=config.decoder_depth,
-                decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio)
+                decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio, norm_pix_loss=config.norm_pix_loss)
     decay = [p for n, p in model.named_parameters() if p.requires_grad and p.ndim >= 2 and "token" not in n]
     no_decay = [p for n, p in model.named_parameters() if p.requires_grad and (p.ndim < 2 or "token" in n)]
     optimizer = torch.optim.AdamW(
