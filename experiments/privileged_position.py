@@ -147,7 +147,8 @@ def main() -> None:
     for n in demos:
         for init in args.inits:
             run = work / "points" / f"{init}_{n}"
-            epochs = grid.scaled_epochs(args.epochs, n, max(demos))
+            # --epochs is the base run's count at its own demos: every point gets its gradient steps
+            epochs = grid.scaled_epochs(args.epochs, n, max(len(base["demos"]["train"]), *demos))
             fine = grid.finetune_steps(data=[encoded / args.task], init=work / "pretrain" if init == "rpt" else "scratch",
                                        run=run, task=args.task, episodes=n, epochs=epochs,
                                        eval_episodes=args.eval_episodes, **grid.policy_settings(args),
