@@ -1,13 +1,15 @@
 """Is perception the limit? Behaviour cloning with the target's true position in place of one camera.
 
-A diagnostic, not a method: the scratch actor of the ``--base`` pipeline run is fine-tuned again,
-identically, except that one camera's latent slot (``--camera``, default the least used,
-``right``) holds the task target's true position (``("privileged", "object_pos")`` of the
-target, standardized, repeated to the latent width) at every step, in training and in
-evaluation. If this actor succeeds where the vision-only one fails, the frozen latents, not
-the control or the amount of data, are what is missing.
+A diagnostic, not a method: the ``--base`` pipeline run's fine-tuning is repeated, identically
+(trunk, epochs scaled to equal gradient steps for fewer ``--demos``, execution), except that one
+camera's latent slot (``--camera``, default the least used, ``right``) holds the task target's
+true position (``("privileged", "object_pos")`` of the target, standardized, repeated to the
+latent width) at every step, in training and in evaluation. ``--inits rpt`` also pre-trains, as
+the base run did, on its pre-training datasets privileged the same way. If these actors succeed
+where the vision-only one fails, the frozen latents, not the control or the amount of data, are
+what is missing.
 
-    python experiments/privileged_position.py --base runs/small --task pick
+    python experiments/privileged_position.py --base runs/small --task pick --demos 25 50 100 --inits rpt scratch
 """
 
 from __future__ import annotations
