@@ -163,7 +163,8 @@ def main() -> None:
             keys.append((init, n, run))
     prep = [grid.Job("pretrain", pre_steps)] if pre_steps else []
     # the scratch points train beside the shared pre-training; the rpt points start after it
-    later = [job for job, (init, _, _) in zip(jobs, keys) if init == "rpt"]
+    pending = pre_steps and not all(step.finished() for step in pre_steps)
+    later = [job for job, (init, _, _) in zip(jobs, keys) if init == "rpt"] if pending else []
     for phase in ([*prep, *(job for job in jobs if job not in later)], later):
         grid.run_jobs(phase, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
                       report_only=args.report_only)
