@@ -81,7 +81,7 @@ def _cmd_pretrain_vision(args: argparse.Namespace) -> int:
         arch=args.arch, image_size=args.image_size, patch_size=args.patch_size,
         depth=None if args.depth == 0 else args.depth, steps=args.steps, batch_size=args.batch_size,
         lr=args.lr, seed=args.seed, threads=args.threads, save_every=args.save_every,
-        mask_ratio=args.mask_ratio, norm_pix_loss=not args.no_norm_pix_loss,
+        mask_ratio=args.mask_ratio, norm_pix_loss=not args.no_norm_pix_loss, pool=args.pool,
     )
     result = pretrain_mae(args.data, args.out, config, progress=not args.quiet)
     losses = result["losses"]
@@ -97,7 +97,7 @@ def _cmd_pretrain_vision(args: argparse.Namespace) -> int:
 def _cmd_encode(args: argparse.Namespace) -> int:
     from rpt_torchrl.vision import encode_dataset
 
-    meta = encode_dataset(args.data, args.out, args.encoder, batch_size=args.batch_size,
+    meta = encode_dataset(args.data, args.out, args.encoder, batch_size=args.batch_size, pool=args.pool,
                           keep_images=args.keep_images, progress=not args.quiet)
     enc = meta["encoder"]
     print(
@@ -109,6 +109,7 @@ def _cmd_encode(args: argparse.Namespace) -> int:
 
 def _add_vision_commands(sub) -> None:
     from rpt_torchrl.vision.mae import MAEConfig
+    from rpt_torchrl.vision.vit import POOLS
 
     d = MAEConfig()
     pre = sub.add_parser("pretrain-vision", help="in-domain MAE pre-training of a ViT encoder on dataset frames")
@@ -126,6 +127,9 @@ def _add_vision_commands(sub) -> None:
     pre.add_argument("--mask-ratio", type=float, default=d.mask_ratio, help="hidden fraction of patches")
     pre.add_argument("--no-norm-pix-loss", action="store_true",
                      help="reconstruct absolute pixels, not per-patch normalized ones")
+    pre.add_argument("--pool", default=d.pool, choices=list(POOLS),
+                     help="latent stored with the encoder: mean of the patch tokens (RPT), CLS, or keypoints "
+                          "(each channel's spatial soft-argmax)")
     pre.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 is faster on a busy 2-core box)")
     pre.add_argument("--save-every", type=int, default=None, help="also write the encoder every N steps")
     pre.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -136,6 +140,8 @@ def _add_vision_commands(sub) -> None:
     enc.add_argument("--data", required=True, help="dataset directory to encode")
     enc.add_argument("--encoder", required=True, help="ENCODER.pt (pretrain-vision output) or mvp:CHECKPOINT.pth")
     enc.add_argument("--out", required=True, help="output dataset directory")
+    enc.add_argument("--pool", default=None, choices=list(POOLS),
+                     help="override the encoder's pooling (default: the file's; mean for mvp:)")
     enc.add_argument("--keep-images", action="store_true", help="keep the camera images next to the latents")
     enc.add_argument("--batch-size", type=int, default=256, help="steps per encoder call (one image per camera each)")
     enc.add_argument("--quiet", action="store_true", help="no progress bar")

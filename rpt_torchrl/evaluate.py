@@ -125,7 +125,7 @@ def evaluate(
     spec = encoder or identity.get("spec")
     if spec is None:
         raise ValueError(f"{policy_run} does not record its vision encoder: pass --encoder PATH (or mvp:PATH).")
-    vision, loaded = load_encoder(spec)
+    vision, loaded = load_encoder(spec, pool=identity.get("pool"))  # the pooling the data was encoded with
     if identity.get("sha256") and loaded.get("sha256") != identity["sha256"]:
         raise ValueError(f"the encoder {spec} is not the one the fine-tuning data was encoded with "
                          f"(sha256 {loaded.get('sha256', '?')[:12]} vs {identity['sha256'][:12]}): pass that encoder.")

@@ -103,6 +103,29 @@ class TestViTEncoder:
             manual = block(manual)
         torch.testing.assert_close(tokens, mean_enc.norm(manual))
 
+    def test_keypoints_pool(self):
+        from rpt_torchrl.vision.vit import spatial_soft_argmax
+
+        enc = tiny_encoder(pool="keypoints")
+        assert enc.latent_dim == 64 and enc.embed_dim == 32
+        x = torch.randn(3, 3, 32, 32)
+        keypoints = enc(x)
+        assert keypoints.shape == (3, 64) and keypoints.abs().max() <= 1.0
+        torch.testing.assert_close(keypoints, spatial_soft_argmax(enc.forward_tokens(x)[:, 1:], 4))
+        # A feature that fires at one patch points there; moving it moves the keypoint, in grid units.
+        patches = torch.zeros(2, 16, 1)
+        patches[0, 4 * 0 + 3, 0] = 50.0  # row 0, column 3
+        patches[1, 4 * 2 + 1, 0] = 50.0  # row 2, column 1
+        expected = torch.tensor([[-1.0, 1.0], [1 / 3, -1 / 3]])
+        sharp = spatial_soft_argmax(patches, 4, temperature=0.05).view(2, 2)
+        torch.testing.assert_close(sharp, expected, atol=1e-3, rtol=0)
+        soft = spatial_soft_argmax(patches, 4).view(2, 2)  # pulled toward the centre, same direction
+        assert torch.all(soft.sign() == expected.sign()) and torch.all(soft.abs() < expected.abs())
+        # A constant channel carries no position: its keypoint is the grid centre.
+        torch.testing.assert_close(spatial_soft_argmax(torch.ones(1, 16, 1), 4), torch.zeros(1, 2))
+        with pytest.raises(ValueError, match=r"patches must be \[B, 16, D\]"):
+            spatial_soft_argmax(torch.zeros(1, 9, 1), 4)
+
     def test_visible_tokens(self):
         enc = tiny_encoder()
         x = torch.randn(2, 3, 32, 32)
@@ -293,15 +316,18 @@ class TestMAE:
     def test_config_is_validated(self):
         with pytest.raises(ValueError, match="mask_ratio"):
             MAEConfig(mask_ratio=1.0)
+        with pytest.raises(ValueError, match="pool='max' is unknown"):
+            MAEConfig(pool="max")
 
     def test_pretrain_writes_a_loadable_encoder_and_a_curve(self, pick_dataset, tmp_path):
         config = MAEConfig(arch="vit_tiny", depth=1, image_size=32, patch_size=8, steps=4, batch_size=8,
-                           decoder_dim=32, decoder_depth=1, norm_pix_loss=False, mask_ratio=0.5)
+                           decoder_dim=32, decoder_depth=1, norm_pix_loss=False, mask_ratio=0.5, pool="keypoints")
         result = pretrain_mae([pick_dataset], tmp_path / "enc.pt", config, progress=False)
         assert len(result["losses"]) == 4 and all(torch.isfinite(torch.tensor(result["losses"])))
         assert result["loss_png"].exists() and result["loss_png"].read_bytes()[:4] == b"\x89PNG"
         encoder, identity = load_encoder(str(tmp_path / "enc.pt"))
         assert encoder.arch.depth == 1 and encoder.embed_dim == 192
+        assert encoder.pool == "keypoints" and identity["latent_dim"] == 384  # the file keeps its pooling
         assert identity["source"]["datasets"][0]["cameras"] == list(CAMERAS)
         assert identity["source"]["steps_done"] == 4 and "final_loss" in identity["source"]
         assert identity["source"]["config"]["norm_pix_loss"] is False and identity["source"]["config"]["mask_ratio"] == 0.5
@@ -360,6 +386,16 @@ class TestLatentVisionTransform:
         td = env.rollout(3)
         assert td[LATENT_KEY].shape == (3, 2, 32) and td[("next", *LATENT_KEY)].shape == (3, 2, 32)
         assert ("observation", "image") not in td.keys(True)
+
+    def test_env_with_keypoints(self):
+        from torchrl.envs.utils import check_env_specs
+
+        from rpt_torchrl.envs import make_env
+
+        env = make_env("pick", cameras=("left",), image_size=32, seed=0)
+        env.append_transform(LatentVisionTransform(tiny_encoder(pool="keypoints"), in_keys=[image_key("left")]))
+        check_env_specs(env)
+        assert env.observation_spec[LATENT_KEY].shape == (1, 64)
 
     def test_serial_env(self):
         from torchrl.envs import SerialEnv, TransformedEnv
@@ -515,6 +551,11 @@ class TestCLI:
         assert main(["encode", "--data", str(pick_dataset), "--encoder", str(enc), "--out", str(out), "--quiet"]) == 0
         assert "3 cameras x 192 dims" in capsys.readouterr().out
         assert load_dataset(out).storage[:][LATENT_KEY].shape[-2:] == (3, 192)
+        keypoints = tmp_path / "keypoints"
+        assert main(["encode", "--data", str(pick_dataset), "--encoder", str(enc), "--out", str(keypoints),
+                     "--pool", "keypoints", "--quiet"]) == 0
+        assert "(keypoints pool, 3 cameras x 384 dims" in capsys.readouterr().out
+        assert load_dataset(keypoints).storage[:][LATENT_KEY].shape[-2:] == (3, 384)
         # A different encoder into the same directory is refused, with the reason on stderr.
         other = save_encoder(tmp_path / "other.pt", tiny_encoder())
         assert main(["encode", "--data", str(pick_dataset), "--encoder", str(other), "--out", str(out),

@@ -352,7 +352,8 @@ def load_encoder(spec: str, *, pool: str | None = None) -> tuple[ViTEncoder, dic
         spec: ``"PATH"`` or ``"mvp:PATH"``.
 
     Keyword Args:
-        pool: overrides the file's pooling (MVP default: ``"mean"``, as RPT).
+        pool: overrides the file's pooling (MVP default: ``"mean"``, as RPT): ``"mean"``,
+            ``"cls"`` or ``"keypoints"``.
 
     Returns:
         ``(encoder, identity)``, the encoder in eval mode.
@@ -380,6 +381,7 @@ def load_encoder(spec: str, *, pool: str | None = None) -> tuple[ViTEncoder, dic
         "mean": [float(m) for m in mean],
         "std": [float(s) for s in std],
         "embed_dim": encoder.embed_dim,
+        "latent_dim": encoder.latent_dim,
         "source": source,
     }
     return encoder, identity

@@ -47,6 +47,7 @@ def encode_dataset(
     encoder_spec: str,
     *,
     batch_size: int = 256,
+    pool: str | None = None,
     keep_images: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -59,6 +60,8 @@ def encode_dataset(
 
     Keyword Args:
         batch_size: steps per encoder call (each step gives one image per camera).
+        pool: the latent (:data:`~rpt_torchrl.vision.vit.POOLS`); ``None``: the encoder file's
+            own (``"mean"`` for ``mvp:``).
         keep_images: keep the camera images next to the latents.
         progress: show a tqdm bar.
 
@@ -86,7 +89,7 @@ def encode_dataset(
     cameras = list(meta_src.get("cameras") or [])
     if not cameras:
         raise DatasetError(f"{src} has no camera images (collected without pixels); there is nothing to encode.")
-    encoder, identity = load_encoder(encoder_spec)
+    encoder, identity = load_encoder(encoder_spec, pool=pool)
     identity = identity | {"cameras": cameras}
     source = str(src.resolve())
 

@@ -24,7 +24,7 @@ from torch import nn
 from rpt_torchrl.keys import image_key
 from rpt_torchrl.vision.checkpoint import IMAGENET_MEAN, IMAGENET_STD, save_encoder
 from rpt_torchrl.models.transformer import Block
-from rpt_torchrl.vision.vit import ViTEncoder, init_weights, sincos_pos_embed
+from rpt_torchrl.vision.vit import POOLS, ViTEncoder, init_weights, sincos_pos_embed
 
 logger = logging.getLogger(__name__)
 
@@ -170,7 +170,9 @@ class MAEConfig:
         decoder_dim: decoder width.
         decoder_depth: decoder blocks.
         decoder_heads: decoder heads.
-        pool: pooling stored with the encoder (``mean``: RPT).
+        pool: the latent stored with the encoder: ``mean`` of the patch tokens (RPT), ``cls``,
+            or ``keypoints`` (each channel's spatial soft-argmax, ``2 x`` the width; keeps where
+            things are, which the mean loses on this scene's small frames).
         seed: seeds initialisation, frame sampling and masks.
         threads: torch CPU threads (``None``: torch's default; 1 is often faster on a
             shared 2-core machine, where two OpenMP threads wait on each other).
@@ -207,6 +209,8 @@ class MAEConfig:
             raise ValueError(f"lr must be > 0; got {self.lr}.")
         if not 0.0 < self.mask_ratio < 1.0:
             raise ValueError(f"mask_ratio must be in (0, 1); got {self.mask_ratio}.")
+        if self.pool not in POOLS:
+            raise ValueError(f"pool={self.pool!r} is unknown; allowed: {list(POOLS)}.")
 
     def build_encoder(self) -> ViTEncoder:
         """A freshly initialised encoder of this config's shape (seeded by ``seed``)."""

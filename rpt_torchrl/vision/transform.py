@@ -155,7 +155,7 @@ class _FrozenEncoder(_EnvPathMixin, Transform):
     def _apply_transform(self, images: torch.Tensor) -> torch.Tensor:
         lead = images.shape[:-3]
         flat = images.reshape(-1, *images.shape[-3:])  # [M, 3, S, S]
-        dim = self.encoder.embed_dim
+        dim = self.encoder.latent_dim
         if flat.shape[0] == 0:
             return images.new_zeros(*lead, dim)
         param = next(self.encoder.parameters())
@@ -172,7 +172,7 @@ class _FrozenEncoder(_EnvPathMixin, Transform):
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         spec = observation_spec[self.in_keys[0]]
         observation_spec[self.out_keys[0]] = Unbounded(
-            shape=torch.Size([*spec.shape[:-3], self.encoder.embed_dim]), dtype=torch.float32, device=spec.device
+            shape=torch.Size([*spec.shape[:-3], self.encoder.latent_dim]), dtype=torch.float32, device=spec.device
         )
         return observation_spec
 

@@ -16,7 +16,7 @@ from torch import nn
 
 from rpt_torchrl.models.transformer import Block
 
-POOLS = ("mean", "cls")
+POOLS = ("mean", "cls", "keypoints")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +136,10 @@ class ViTEncoder(nn.Module):
     The input is a normalized float image batch ``[B, 3, H, W]`` (RGB in ``[0, 1]``, then
     ImageNet mean/std; :class:`~rpt_torchrl.vision.LatentVisionTransform` does this from
     uint8 camera frames). ``pool="mean"`` returns the mean of the normed patch tokens (RPT),
-    ``pool="cls"`` the normed CLS token (MVP's own code).
+    ``pool="cls"`` the normed CLS token (MVP's own code), ``pool="keypoints"`` the spatial
+    soft-argmax of every channel over the patch grid (:func:`spatial_soft_argmax`, ``[B, 2D]``:
+    where each feature fires, not only how much — a departure from the paper for small, low
+    resolution encoders whose mean-pooled latent loses the objects' positions).
 
     Keyword Args:
         embed_dim: token width ``D``.
@@ -145,7 +148,7 @@ class ViTEncoder(nn.Module):
         image_size: input side in pixels.
         patch_size: patch side in pixels.
         mlp_ratio: MLP hidden width over ``embed_dim``.
-        pool: ``"mean"`` or ``"cls"``.
+        pool: ``"mean"``, ``"cls"`` or ``"keypoints"``.
 
     .. note:: ``pos_embed`` is MAE's fixed 2D sin-cos table (a parameter that does not
         train, as in MAE), so an encoder is tied to one ``image_size``: resize the images
@@ -157,6 +160,8 @@ class ViTEncoder(nn.Module):
         torch.Size([5, 64])
         >>> encoder.forward_tokens(torch.randn(5, 3, 32, 32)).shape  # CLS + 16 patches
         torch.Size([5, 17, 64])
+        >>> ViTEncoder(embed_dim=64, depth=2, num_heads=4, image_size=32, patch_size=8, pool="keypoints").latent_dim
+        128
         >>> ViTEncoder.from_name("vit_small").arch.num_heads
         12
     """
@@ -174,7 +179,8 @@ class ViTEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if pool not in POOLS:
-            raise ValueError(f"pool={pool!r} is unknown; allowed: {list(POOLS)} (mean: RPT, cls: MVP).")
+            raise ValueError(f"pool={pool!r} is unknown; allowed: {list(POOLS)} (mean: RPT, cls: MVP, "
+                             "keypoints: spatial soft-argmax).")
         self.arch = ViTArch(embed_dim, depth, num_heads, image_size, patch_size, mlp_ratio)
         self.pool = pool
         self.patch_embed = PatchEmbed(patch_size, embed_dim)
@@ -198,7 +204,7 @@ class ViTEncoder(nn.Module):
         Keyword Args:
             image_size: input side in pixels.
             patch_size: patch side; ``None`` keeps 16.
-            pool: ``"mean"`` or ``"cls"``.
+            pool: ``"mean"``, ``"cls"`` or ``"keypoints"``.
         """
         if name not in ARCHS:
             raise ValueError(f"arch {name!r} is unknown; allowed: {sorted(ARCHS)}.")
@@ -234,6 +240,11 @@ class ViTEncoder(nn.Module):
     def embed_dim(self) -> int:
         """Latent width ``D``."""
         return self.arch.embed_dim
+
+    @property
+    def latent_dim(self) -> int:
+        """Width of ``encoder(x)``: ``D``, or ``2 D`` with ``pool="keypoints"``."""
+        return 2 * self.embed_dim if self.pool == "keypoints" else self.embed_dim
 
     @property
     def image_size(self) -> int:
@@ -279,8 +290,12 @@ class ViTEncoder(nn.Module):
         return self._run_blocks(visible)
 
     def pool_tokens(self, tokens: torch.Tensor) -> torch.Tensor:
-        """``[B, 1 + N, D] -> [B, D]`` by this encoder's ``pool``."""
-        return tokens[:, 1:].mean(1) if self.pool == "mean" else tokens[:, 0]
+        """``[B, 1 + N, D] -> [B, latent_dim]`` by this encoder's ``pool``."""
+        if self.pool == "mean":
+            return tokens[:, 1:].mean(1)
+        if self.pool == "cls":
+            return tokens[:, 0]
+        return spatial_soft_argmax(tokens[:, 1:], self.arch.grid_size)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.pool_tokens(self.forward_tokens(x))
@@ -291,6 +306,42 @@ class ViTEncoder(nn.Module):
             f"embed_dim={a.embed_dim}, depth={a.depth}, num_heads={a.num_heads}, image_size={a.image_size}, "
             f"patch_size={a.patch_size}, pool={self.pool!r}"
         )
+
+
+def spatial_soft_argmax(patches: torch.Tensor, grid_size: int, *, temperature: float = 1.0) -> torch.Tensor:
+    """Where each channel fires on the patch grid: ``[B, g*g, D] -> [B, 2 D]``.
+
+    Each channel is standardized over the patches of its image, turned into a softmax
+    distribution over them (``temperature`` scales the standardized values), and reduced to its
+    expected (row, column) in ``[-1, 1]`` — the parameter-free "spatial soft-argmax" keypoints of
+    Levine et al. (2016), here over frozen ViT tokens. Output order: channel 0's (row, col),
+    channel 1's, ...
+
+    Args:
+        patches: patch tokens in row-major grid order, ``[B, g*g, D]``.
+        grid_size: ``g``.
+
+    Keyword Args:
+        temperature: softmax temperature over the standardized channel values.
+
+    Examples:
+        >>> patches = torch.zeros(1, 4, 2)
+        >>> patches[0, 3, 0] = 10.0  # channel 0 fires at row 1, column 1 (the +1, +1 corner) of a 2x2 grid
+        >>> spatial_soft_argmax(patches, 2).view(2, 2)  # soft: the other patches keep some weight
+        tensor([[0.6150, 0.6150],
+                [0.0000, 0.0000]])
+    """
+    if patches.ndim != 3 or patches.shape[1] != grid_size * grid_size:
+        raise ValueError(f"patches must be [B, {grid_size * grid_size}, D] for grid_size={grid_size}; "
+                         f"got {list(patches.shape)}.")
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0; got {temperature}.")
+    mean = patches.mean(1, keepdim=True)
+    std = patches.std(1, keepdim=True)
+    weights = ((patches - mean) / (std + 1e-6) / temperature).softmax(1)  # [B, N, D], sums to 1 over N
+    axis = torch.linspace(-1.0, 1.0, grid_size, dtype=patches.dtype, device=patches.device)
+    coords = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)  # [N, (row, col)]
+    return torch.einsum("bnd,nk->bdk", weights, coords).flatten(1)
 
 
 def num_params(module: nn.Module) -> int:
