@@ -6,11 +6,14 @@ import numpy as np
 from dm_control import composer, mjcf
 
 SIDE_CAMERAS = {
-    "left": ((0.5, 0.85, 0.6), (0.42, 0.0, 0.15)),
-    "right": ((0.5, -0.85, 0.6), (0.42, 0.0, 0.15)),
+    "left": ((0.95, 0.5, 0.55), (0.52, 0.0, 0.03)),
+    "right": ((0.95, -0.5, 0.55), (0.52, 0.0, 0.03)),
 }
-"""Camera name -> (position, point looked at), in metres."""
-SIDE_CAMERA_FOVY = 55.0
+"""Camera name -> (position, point looked at), in metres: in front of the table, left and right
+of the robot, both aimed at the workspace centre, so the arm reaches toward them and never
+hides the objects. Framed on the workspace: at 64 px a 5 cm cube is about 8 px wide (it was
+4 px from the earlier side views at y = +-0.85, whose upper half was wall and sky)."""
+SIDE_CAMERA_FOVY = 42.0
 
 
 def look_at_xyaxes(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
