@@ -61,11 +61,12 @@ class Preset:
 
 PRESETS = {
     "tiny": Preset("tiny", episodes=6, demos=5, image_size=32,
-                   mae=dict(image_size=32, patch_size=8, depth=2, steps=60, batch_size=32, decoder_depth=1),
+                   mae=dict(image_size=32, patch_size=8, depth=2, steps=60, batch_size=32, decoder_depth=1,
+                            pool="keypoints"),
                    model=dict(hidden_dim=64, num_heads=4, num_blocks=2, context_length=4, chunk_size=8),
                    pretrain_epochs=3, finetune_epochs=6, batch_size=32, eval_episodes=6),
     "small": Preset("small", episodes=120, demos=100, image_size=64,
-                    mae=dict(image_size=64, patch_size=8, depth=6, steps=600, batch_size=64),
+                    mae=dict(image_size=64, patch_size=8, depth=6, steps=600, batch_size=64, pool="keypoints"),
                     model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=16, batch_size=64,
                     eval_episodes=50, temporal_ensemble=0.01),
     "full": Preset("full", episodes=2000, demos=500, image_size=128,
