@@ -1,7 +1,7 @@
 """Where does the target's position get lost: in the encoder, or in the pooling?
 
 Ridge probes (``rpt_torchrl.vision.probe.linear_probe``, split by episode) from one encoder's
-tokens pooled several ways, and from raw downsampled pixels, to the task target's xy
+tokens pooled several ways (whatever pooling the file stores), and from raw downsampled pixels, to the task target's xy
 (``("privileged", "object_pos")`` of the red cube). If raw pixels beat the latents, the encoder
 (not the pooling) discards the position.
 
@@ -21,11 +21,12 @@ from rpt_torchrl.keys import EPISODE_KEY, image_key
 from rpt_torchrl.vision import load_encoder
 from rpt_torchrl.vision.mae import _resize, normalize_frames
 from rpt_torchrl.vision.probe import linear_probe, privileged_target
+from rpt_torchrl.vision.vit import spatial_soft_argmax
 
 
 @torch.no_grad()
 def pooled_features(encoder, frames: torch.Tensor, *, mean, std, batch_size: int = 256) -> dict[str, torch.Tensor]:
-    """``{pooling: [N, F]}`` of uint8 frames ``[N, H, W, 3]``: mean, CLS, 2×2 grid of means, raw pixels."""
+    """``{pooling: [N, F]}`` of uint8 frames ``[N, H, W, 3]``: mean, CLS, 2×2 grid of means, keypoints, raw pixels."""
     tokens = torch.cat([encoder.forward_tokens(_resize(normalize_frames(frames[s : s + batch_size], mean=mean, std=std),
                                                        encoder.image_size))
                         for s in range(0, frames.shape[0], batch_size)])
@@ -34,6 +35,7 @@ def pooled_features(encoder, frames: torch.Tensor, *, mean, std, batch_size: int
     grid = patches.reshape(-1, 2, side // 2, 2, side // 2, tokens.shape[-1]).mean((2, 4)).flatten(1)
     pixels = frames.permute(0, 3, 1, 2).float() / 255
     return {"mean (RPT)": patches.mean((1, 2)), "cls": tokens[:, 0], "2x2 grid of means": grid,
+            "keypoints": spatial_soft_argmax(tokens[:, 1:], side),
             "pixels 8x8": torch.nn.functional.interpolate(pixels, size=8, mode="area").flatten(1),
             "pixels 16x16": torch.nn.functional.interpolate(pixels, size=16, mode="area").flatten(1)}
 

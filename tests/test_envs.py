@@ -239,3 +239,34 @@ class TestRoleColours:
             distractors.update(others)
         if task == "pick":
             assert len(distractors) > 2  # distractor colours are drawn, not fixed
+
+
+class TestSideCameras:
+    """The fixed cameras are framed on the workspace: every object of every layout is in view,
+    and a 5 cm cube is >= 4 px across at 64 px anywhere on the table (median 5; the earlier side
+    views gave 2.6-3.7)."""
+
+    @staticmethod
+    def pixel(physics, camera: str, point: np.ndarray, size: int) -> np.ndarray:
+        """(column, row) of a world point in a ``size`` px image of a MuJoCo camera (pinhole)."""
+        cam = physics.model.name2id(camera, "camera")
+        position, rotation = physics.data.cam_xpos[cam], physics.data.cam_xmat[cam].reshape(3, 3)
+        x, y, z = rotation.T @ (point - position)  # camera frame: looks along -z, +y up
+        focal = size / 2 / np.tan(np.deg2rad(physics.model.cam_fovy[cam]) / 2)
+        return np.array([size / 2 + focal * x / -z, size / 2 - focal * y / -z])
+
+    @pytest.mark.parametrize("task", ["pick", "stack", "bin_pick"])
+    def test_objects_project_inside_both_views(self, task):
+        env = make_env(task, from_pixels=False, seed=11)
+        base = env.base_env._env
+        for _ in range(10):
+            positions = env.reset()["privileged", "object_pos"].double().numpy()
+            for camera in ("left_camera", "right_camera"):
+                for point in positions:
+                    column, row = self.pixel(base.physics, camera, point, 64)
+                    assert 2 <= column <= 62 and 2 <= row <= 62, (task, camera, point, column, row)
+                    cam = base.physics.model.name2id(camera, "camera")
+                    sideways = base.physics.data.cam_xmat[cam].reshape(3, 3)[:, 0] * H  # half a cube along the image x
+                    width = (self.pixel(base.physics, camera, point + sideways, 64)
+                             - self.pixel(base.physics, camera, point - sideways, 64))[0]
+                    assert width >= 4, (task, camera, point, width)

@@ -11,8 +11,8 @@ SIDE_CAMERAS = {
 }
 """Camera name -> (position, point looked at), in metres: in front of the table, left and right
 of the robot, both aimed at the workspace centre, so the arm reaches toward them and never
-hides the objects. Framed on the workspace: at 64 px a 5 cm cube is about 8 px wide (it was
-4 px from the earlier side views at y = +-0.85, whose upper half was wall and sky)."""
+hides the objects. Framed on the workspace: at 64 px a 5 cm cube is 4.2-6.3 px across (median 5;
+it was 2.6-3.7 px from the earlier side views at y = +-0.85, whose upper half was wall and sky)."""
 SIDE_CAMERA_FOVY = 42.0
 
 
