@@ -15,6 +15,7 @@ run() { echo "+ $*"; "$@"; }
 mkdir -p results/small_preset
 cp "$BASE/report.md" "$BASE/report.json" "$BASE/success.png" results/small_preset/
 common=(--base "$BASE" --eval-episodes "$EVAL")
+run python experiments/vision_pooling.py "${common[@]}" --task pick --pools mean keypoints --inits scratch rpt
 run python experiments/privileged_position.py "${common[@]}" --task pick --demos 25 50 100 --inits rpt scratch
 run python experiments/sample_complexity.py "${common[@]}" --task pick --demos 10 25 50 100
 run python experiments/finetune_modes.py "${common[@]}" --task pick --demos 100 --modes head 1 2 3 all

@@ -118,3 +118,29 @@ def test_privileged_position_diagnostic_on_the_tiny_run(tiny_run, tmp_path):
     expected = (target_position(raw) - statistics[0]) / statistics[1]
     assert torch.allclose(latents[:, 2, :3], expected[:, 0:1].expand(-1, 3), atol=1e-5)
     assert torch.equal(latents[:, :2], original[:, :2])
+
+
+@pytest.mark.slow
+def test_vision_pooling_experiment_on_the_tiny_run(tiny_run, tmp_path):
+    ran = _experiment("vision_pooling.py", tiny_run, tmp_path, "--pools", "keypoints", "mean",
+                      "--inits", "scratch", "rpt")
+    rows = json.loads((ran["results"] / "pick" / "table.json").read_text())["rows"]
+    assert [(r["pool"], r["init"]) for r in rows] == [("keypoints", "scratch"), ("keypoints", "rpt"),
+                                                      ("mean", "scratch"), ("mean", "rpt")]
+    assert all(r["episodes"] == 2 and r["train_episodes"] == 5 for r in rows)
+    # the base run's pooling trains on the base run's encoding and pre-training; the other is encoded and
+    # pre-trained again, with the same encoder file
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+
+    def trained_on(pool, init):
+        payload = load_checkpoint(ran["work"] / "pick" / pool / init / "finetune", kind="finetune")
+        return [pathlib.Path(p).resolve() for p in payload["data"]["paths"]]
+
+    assert trained_on("keypoints", "scratch") == [(tiny_run / "encoded" / "pick").resolve()]
+    assert trained_on("mean", "rpt") == [(ran["work"] / "pick" / "mean" / "encoded" / "pick").resolve()]
+    meta = json.loads((ran["work"] / "pick" / "mean" / "encoded" / "pick" / "meta.json").read_text())
+    base = json.loads((tiny_run / "encoded" / "pick" / "meta.json").read_text())
+    assert meta["encoder"]["pool"] == "mean" and base["encoder"]["pool"] == "keypoints"
+    assert meta["encoder"]["sha256"] == base["encoder"]["sha256"] and meta["latent_dim"] * 2 == base["latent_dim"]
+    pretrain = load_checkpoint(ran["work"] / "pick" / "mean" / "pretrain" / "checkpoint.pt", kind="pretrain")
+    assert pretrain["model_config"]["latent_dim"] == meta["latent_dim"]
