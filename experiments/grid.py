@@ -38,7 +38,8 @@ class Step:
     argv: list[str]
     done: pathlib.Path
     min_episodes: int | None = None
-    """For a dataset's ``meta.json``: finished once it holds this many episodes."""
+    """For a dataset's ``meta.json`` or an evaluation's ``results.json``: finished once it holds this
+    many episodes (a larger ``--eval-episodes`` evaluates a point again, on more layouts)."""
 
     def finished(self) -> bool:
         if not self.done.exists():
@@ -46,7 +47,8 @@ class Step:
         if self.done.name == "summary.json":
             return bool(json.loads(self.done.read_text()).get("finished"))
         if self.min_episodes is not None:
-            return json.loads(self.done.read_text())["num_episodes"] >= self.min_episodes
+            written = json.loads(self.done.read_text())
+            return written.get("num_episodes", written.get("episodes", 0)) >= self.min_episodes
         return True
 
     @property
@@ -110,7 +112,10 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
                 "--out", str(run / "eval"), "--quiet"]
     if temporal_ensemble:
         evaluate += ["--temporal-ensemble", str(temporal_ensemble)]
-    return [Step(fine, run / "finetune" / "summary.json"), Step(evaluate, run / "eval" / "results.json")]
+    # a point linked to the pipeline's own evaluation is never re-evaluated into the pipeline run
+    linked = (run / "eval").is_symlink()
+    return [Step(fine, run / "finetune" / "summary.json"),
+            Step(evaluate, run / "eval" / "results.json", min_episodes=None if linked else eval_episodes)]
 
 
 def pretrain_step(*, data: Sequence[str | os.PathLike], run: pathlib.Path, epochs: int,

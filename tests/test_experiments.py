@@ -30,6 +30,10 @@ def test_a_step_is_finished_only_when_its_output_says_so(tmp_path):
     meta.write_text(json.dumps({"num_episodes": 5}))
     assert not grid.Step(["true"], meta, min_episodes=10).finished()  # the dataset must grow
     assert grid.Step(["true"], meta, min_episodes=5).finished()
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"episodes": 50}))
+    assert not grid.Step(["true"], results, min_episodes=150).finished()  # evaluated again, on more layouts
+    assert grid.Step(["true"], results, min_episodes=50).finished()
 
 
 def test_jobs_run_in_order_and_failures_are_named(tmp_path):
@@ -75,6 +79,21 @@ def test_finetune_steps_pass_the_policy_settings(tmp_path):
     plain, _ = grid.finetune_steps(data=["d"], init="scratch", run=tmp_path / "r", task="pick", episodes=5,
                                    epochs=3, eval_episodes=50)
     assert "--mask-past" not in plain.argv
+
+
+def test_more_evaluation_episodes_evaluate_again_but_never_into_a_linked_pipeline_run(tmp_path):
+    run = tmp_path / "r"
+    (run / "eval").mkdir(parents=True)
+    (run / "eval" / "results.json").write_text(json.dumps({"episodes": 50}))
+    _, evaluate = grid.finetune_steps(data=["d"], init="scratch", run=run, task="pick", episodes=5, epochs=3,
+                                      eval_episodes=150)
+    assert not evaluate.finished()
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / "eval").symlink_to(run / "eval", target_is_directory=True)
+    _, evaluate = grid.finetune_steps(data=["d"], init="scratch", run=linked, task="pick", episodes=5, epochs=3,
+                                      eval_episodes=150)
+    assert evaluate.finished()  # the pipeline's own 50 episodes stand
 
 
 def test_a_pipeline_point_is_reused_only_with_the_same_settings(tmp_path):
