@@ -62,8 +62,7 @@ def main() -> None:
         else:
             start = run / "pretrain"
             steps.append(grid.pretrain_step(data=data, run=start, epochs=pre_epochs,
-                                            config=[*trunk, *(f"{k}={v}" for k, v in
-                                                              grid.masking_settings(paths["pretrain"]).items())]))
+                                            config=grid.pretrain_overrides(paths["pretrain"])))
         steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=start, run=run, task=args.task,
                                      episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
                                      **grid.policy_settings(args),

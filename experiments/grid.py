@@ -354,6 +354,11 @@ def masking_settings(pretrain: pathlib.Path) -> dict[str, str]:
     return {"masking": config["masking"], "mask_ratio_range": ",".join(str(v) for v in config["mask_ratio_range"])}
 
 
+def pretrain_overrides(pretrain: pathlib.Path) -> list[str]:
+    """``--config`` pairs that pre-train a new run as the base run was: its trunk and its masking."""
+    return [*trunk_overrides(pretrain), *(f"{k}={v}" for k, v in masking_settings(pretrain).items())]
+
+
 def pretrain_data(pretrain: pathlib.Path) -> list[str]:
     """The encoded datasets the base run pre-trained on."""
     return list(_model_config(pretrain)["data"]["paths"])

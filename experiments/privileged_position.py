@@ -143,7 +143,7 @@ def main() -> None:
     pre_steps = []
     if "rpt" in args.inits:
         base_pretrain = json.loads((paths["pretrain"] / "summary.json").read_text())
-        config = grid.trunk_overrides(paths["pretrain"]) + [f"{k}={v}" for k, v in grid.masking_settings(paths["pretrain"]).items()]
+        config = grid.pretrain_overrides(paths["pretrain"])
         pre_steps = [grid.pretrain_step(data=[encoded / n for n in pretrain_names], run=work / "pretrain",
                                         epochs=base_pretrain["epochs"], config=config)]
     for n in demos:

@@ -43,8 +43,7 @@ def main() -> None:
     demos = report["preset_settings"]["demos"]
     pretrain_names = [pathlib.Path(d).name for d in grid.pretrain_data(paths["pretrain"])]
     base_pretrain = json.loads((paths["pretrain"] / "summary.json").read_text())
-    pretrain_config = grid.trunk_overrides(paths["pretrain"]) + [
-        f"{k}={v}" for k, v in grid.masking_settings(paths["pretrain"]).items()]
+    pretrain_config = grid.pretrain_overrides(paths["pretrain"])
 
     prep, first, later, keys = [], [], [], []
     for pool in args.pools:
