@@ -9,7 +9,13 @@ unseen stack layouts:
 - ``pick+bin_pick (with failures)``: like the base run, but bin_pick collected with
   ``--noise-scale`` times the expert's pose noise and its failed episodes kept.
 
-    python experiments/cross_task.py --base runs/small --demos 50
+Every start fine-tunes for the gradient steps the base run's demo count gets in ``--epochs``
+(:func:`grid.scaled_epochs`), as sample_complexity does: ``--points-from`` that experiment's
+work directory on the same task links its ``scratch_N`` / ``rpt_N`` points as the scratch and
+base rows when they are the same runs (:func:`grid.reuse_point`) instead of training them again.
+
+    python experiments/cross_task.py --base runs/small --demos 50 \
+        --points-from runs/experiments/sample_complexity/stack
 """
 
 from __future__ import annotations
@@ -30,6 +36,9 @@ def main() -> None:
                         choices=["scratch", "base", "in_task", "with_failures"])
     parser.add_argument("--noise-scale", type=float, default=4.0, help="expert pose noise of the failures variant")
     parser.add_argument("--pretrain-epochs", type=int, default=None, help="default: the base run's")
+    parser.add_argument("--points-from", default=None, metavar="DIR",
+                        help="a sample_complexity work directory on this task whose identical scratch/base points "
+                             "are linked instead of trained again")
     args = parser.parse_args()
     paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
@@ -37,6 +46,10 @@ def main() -> None:
     pre_epochs = args.pretrain_epochs or base_summary["epochs"]
     trunk = grid.trunk_overrides(paths["pretrain"])
     base_data = grid.pretrain_data(paths["pretrain"])
+    base_report = paths["base"] / "report.json"
+    base_demos = json.loads(base_report.read_text())["preset_settings"]["demos"] if base_report.exists() \
+        else args.demos
+    epochs = grid.scaled_epochs(args.epochs, args.demos, base_demos)
     bin_pick_episodes = json.loads((paths["encoded"] / "bin_pick" / "meta.json").read_text())["num_episodes"]
 
     prep = [grid.task_data_job(paths, args.task, episodes=args.demos + max(2, args.demos // 10))]
@@ -55,16 +68,19 @@ def main() -> None:
         label, data = sources[init]
         run = work / init
         steps = []
-        if init == "scratch":
-            start = "scratch"
-        elif init == "base":
-            start = paths["pretrain"]
+        if init in ("scratch", "base"):
+            start = "scratch" if init == "scratch" else paths["pretrain"]
+            if args.points_from:  # sample_complexity names its points <init>_<demos>, init rpt or scratch
+                source = pathlib.Path(args.points_from) / f"{'rpt' if init == 'base' else 'scratch'}_{args.demos}"
+                grid.reuse_point(run, source, data=[paths["encoded"] / args.task], init=start, task=args.task,
+                                 demos=args.demos, epochs=epochs, eval_episodes=args.eval_episodes,
+                                 **grid.policy_settings(args))
         else:
             start = run / "pretrain"
             steps.append(grid.pretrain_step(data=data, run=start, epochs=pre_epochs,
                                             config=grid.pretrain_overrides(paths["pretrain"])))
         steps += grid.finetune_steps(data=[paths["encoded"] / args.task], init=start, run=run, task=args.task,
-                                     episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
+                                     episodes=args.demos, epochs=epochs, eval_episodes=args.eval_episodes,
                                      **grid.policy_settings(args),
                                      config=trunk if init == "scratch" else ())
         jobs.append(grid.Job(init, steps))

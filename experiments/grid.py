@@ -342,6 +342,42 @@ def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, ini
     return True
 
 
+def reuse_point(run: pathlib.Path, source: pathlib.Path, *, data: Sequence[str | os.PathLike],
+                init: str | os.PathLike, task: str, demos: int, epochs: int, eval_episodes: int,
+                trainable: str = "all", temporal_ensemble: float | None = None,
+                mask_past: Sequence[str] = ()) -> bool:
+    """Links another experiment's finished point (``source``) as ``run`` when it is the same run.
+
+    Same fine-tuning data, init, task, demonstrations, epochs, trainable part and masked past
+    modalities, and an evaluation on at least ``eval_episodes`` of the same layouts with the same
+    execution: e.g. cross_task's scratch and base rows are sample_complexity's points at the same
+    demo count, so they are trained once.
+    """
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+
+    result_file, summary_file = source / "eval" / "results.json", source / "finetune" / "summary.json"
+    if run.exists() or not result_file.exists() or not summary_file.exists():
+        return False
+    result, summary = json.loads(result_file.read_text()), json.loads(summary_file.read_text())
+    payload = load_checkpoint(source / "finetune" / "checkpoint.pt", kind="finetune")
+    same_init = str(init) == "scratch" == result["init"] or (
+        str(init) != "scratch" and result["init"] != "scratch"
+        and pathlib.Path(result["init"]).resolve() == pathlib.Path(init).resolve())
+    same_data = [pathlib.Path(p).resolve() for p in payload["data"]["paths"]] == [
+        pathlib.Path(p).resolve() for p in data]
+    if not (same_init and same_data and summary.get("finished") and summary["epochs"] == epochs
+            and (result["task"], result["train_demos"], result["trainable"], result["seed"])
+            == (task, demos, trainable, EVAL_SEED)
+            and result["episodes"] >= eval_episodes
+            and (result.get("temporal_ensemble") or None) == (temporal_ensemble or None)
+            and tuple(payload.get("mask_past", ())) == tuple(mask_past)):
+        return False
+    run.mkdir(parents=True)
+    (run / "finetune").symlink_to((source / "finetune").resolve(), target_is_directory=True)
+    (run / "eval").symlink_to((source / "eval").resolve(), target_is_directory=True)
+    return True
+
+
 def _model_config(pretrain: pathlib.Path) -> dict[str, Any]:
     from rpt_torchrl.train.checkpoint import load_checkpoint
 

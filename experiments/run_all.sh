@@ -4,8 +4,8 @@
 #
 #   experiments/run_all.sh [BASE_RUN] [EVAL_EPISODES]
 #
-# On 2 CPU cores: the pipeline ~40 min, then roughly 5 min per experiment point (one
-# fine-tuning + 50 evaluation episodes; stack points about twice that).
+# On 2 CPU cores: the pipeline 21-40 min, then 8-15 min per experiment point (one fine-tuning
+# + 50 evaluation episodes, two points at once; stack points about 1.5x, pre-training variants more).
 set -euo pipefail
 BASE=${1:-runs/small}
 EVAL=${2:-50}
@@ -22,4 +22,6 @@ run python experiments/finetune_modes.py "${common[@]}" --task pick --demos 100 
 run python experiments/pretrain_variants.py "${common[@]}" --study context_length
 run python experiments/pretrain_variants.py "${common[@]}" --study masking
 run python experiments/sample_complexity.py "${common[@]}" --task stack --demos 25 50 100
-run python experiments/cross_task.py "${common[@]}" --task stack --demos 50
+# its scratch and pick+bin_pick rows are the stack 50-demo points above, linked rather than trained again
+run python experiments/cross_task.py "${common[@]}" --task stack --demos 50 \
+    --points-from runs/experiments/sample_complexity/stack

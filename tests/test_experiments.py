@@ -108,3 +108,40 @@ def test_a_pipeline_point_is_reused_only_with_the_same_settings(tmp_path):
     assert not grid.reuse_pipeline_run(tmp_path / "a", paths, **same)  # the base masked past actions
     assert grid.reuse_pipeline_run(tmp_path / "b", paths, **same, mask_past=("action",))
     assert (tmp_path / "b" / "finetune").resolve() == (base / "finetune_rpt").resolve()
+
+
+def _finished_point(run, *, init="scratch", demos=50, epochs=32, episodes=50, mask_past=(), data=("enc/stack",)):
+    import torch
+
+    from rpt_torchrl.train.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+
+    (run / "finetune").mkdir(parents=True)
+    (run / "eval").mkdir()
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": "finetune",
+                "mask_past": list(mask_past), "data": {"paths": [str(p) for p in data]}},
+               run / "finetune" / "checkpoint.pt")
+    (run / "finetune" / "summary.json").write_text(json.dumps({"finished": True, "epochs": epochs}))
+    (run / "eval" / "results.json").write_text(json.dumps(
+        {"init": str(init), "task": "stack", "train_demos": demos, "trainable": "all", "seed": grid.EVAL_SEED,
+         "episodes": episodes, "temporal_ensemble": 0.01}))
+
+
+def test_another_experiments_point_is_reused_only_when_it_is_the_same_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    source = tmp_path / "sample_complexity" / "scratch_50"
+    _finished_point(source)
+    same = dict(data=["enc/stack"], init="scratch", task="stack", demos=50, epochs=32, eval_episodes=50,
+                temporal_ensemble=0.01)
+    for name, change in [("epochs", {"epochs": 16}), ("demos", {"demos": 25}), ("init", {"init": "pre"}),
+                         ("data", {"data": ["enc/pick"]}), ("task", {"task": "pick"}),
+                         ("episodes", {"eval_episodes": 150}), ("execution", {"temporal_ensemble": None}),
+                         ("mask", {"mask_past": ("action",)}), ("trainable", {"trainable": "head"})]:
+        assert not grid.reuse_point(tmp_path / name, source, **{**same, **change}), name
+        assert not (tmp_path / name).exists()
+    assert grid.reuse_point(tmp_path / "linked", source, **same)
+    assert (tmp_path / "linked" / "eval").resolve() == (source / "eval").resolve()
+    # linked: finished as it stands, never evaluated again into the other experiment's point
+    fine, evaluate = grid.finetune_steps(data=["enc/stack"], init="scratch", run=tmp_path / "linked", task="stack",
+                                         episodes=50, epochs=32, eval_episodes=50)
+    assert fine.finished() and evaluate.finished()
+    assert not grid.reuse_point(tmp_path / "linked", source, **same)  # an existing run is never replaced
