@@ -84,8 +84,11 @@ def test_pretrain_variant_and_finetune_mode_experiments_on_the_tiny_run(tiny_run
     ran = _experiment("pretrain_variants.py", tiny_run, tmp_path / "variants", "--study", "custom",
                       "--variants", "masking=causal", "mask_ratio_range=0.4,0.9", "--demos", "3",
                       "--pretrain-epochs", "1")
-    rows = json.loads((ran["results"] / "custom" / "table.json").read_text())["rows"]
+    # 3 demos is not the tiny run's 5: the points and the table say so, the pre-training is shared
+    rows = json.loads((ran["results"] / "custom_pick_3" / "table.json").read_text())["rows"]
     assert [r["variant"] for r in rows] == ["masking=causal", "mask_ratio_range=0.4,0.9"]
+    assert all(r["train_episodes"] == 3 for r in rows)
+    assert (ran["work"] / "custom" / "masking-causal" / "pick_3" / "eval" / "results.json").exists()
     from rpt_torchrl.train.checkpoint import load_checkpoint
 
     variant = ran["work"] / "custom" / "mask_ratio_range-0.4-0.9" / "pretrain" / "checkpoint.pt"
