@@ -25,3 +25,6 @@ run python experiments/sample_complexity.py "${common[@]}" --task stack --demos 
 # its scratch and pick+bin_pick rows are the stack 50-demo points above, linked rather than trained again
 run python experiments/cross_task.py "${common[@]}" --task stack --demos 50 \
     --points-from runs/experiments/sample_complexity/stack
+# the masking pre-trainings again, fine-tuned where pre-training helped: 50 stack demos
+run python experiments/pretrain_variants.py "${common[@]}" --study masking --task stack --demos 50 \
+    --points-from runs/experiments/sample_complexity/stack
