@@ -50,7 +50,8 @@ def main() -> None:
         parser.error("--study custom needs --variants")
     base_report = paths["base"] / "report.json"
     base_run = json.loads(base_report.read_text()) if base_report.exists() else {}
-    base_task, base_demos = base_run.get("task", args.task), base_run.get("preset_settings", {}).get("demos", args.demos)
+    base_task = base_run.get("task", args.task)
+    base_demos = base_run.get("preset_settings", {}).get("demos", args.demos)
     # the base run's own task and demo count keep the original layout: <variant>/finetune, results/<study>/
     point_dir = "" if (args.task, args.demos) == (base_task, base_demos) else f"{args.task}_{args.demos}"
     work = pathlib.Path(args.work) / args.study
