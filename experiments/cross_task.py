@@ -46,9 +46,7 @@ def main() -> None:
     pre_epochs = args.pretrain_epochs or base_summary["epochs"]
     trunk = grid.trunk_overrides(paths["pretrain"])
     base_data = grid.pretrain_data(paths["pretrain"])
-    base_report = paths["base"] / "report.json"
-    base_demos = json.loads(base_report.read_text())["preset_settings"]["demos"] if base_report.exists() \
-        else args.demos
+    base_demos = grid.base_report(paths).get("preset_settings", {}).get("demos", args.demos)
     epochs = grid.scaled_epochs(args.epochs, args.demos, base_demos)
     bin_pick_episodes = json.loads((paths["encoded"] / "bin_pick" / "meta.json").read_text())["num_episodes"]
 

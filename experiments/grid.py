@@ -267,8 +267,7 @@ def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[
 def resolve_defaults(args: argparse.Namespace) -> dict[str, pathlib.Path]:
     """The base run's paths; ``--epochs``, ``--temporal-ensemble``, ``--mask-past`` default to the base run's."""
     paths = base_paths(args.base)
-    report = json.loads((paths["base"] / "report.json").read_text()) if (paths["base"] / "report.json").exists() else {}
-    settings = report.get("preset_settings", {})
+    settings = base_report(paths).get("preset_settings", {})
     if args.epochs is None:
         args.epochs = settings.get("finetune_epochs", 12)
     if args.temporal_ensemble is None:
@@ -276,6 +275,12 @@ def resolve_defaults(args: argparse.Namespace) -> dict[str, pathlib.Path]:
     if args.mask_past is None:
         args.mask_past = list(settings.get("mask_past", ()))
     return paths
+
+
+def base_report(paths: dict[str, pathlib.Path]) -> dict[str, Any]:
+    """The base pipeline run's ``report.json`` (task, ``preset_settings``); ``{}`` when it has none."""
+    report = paths["base"] / "report.json"
+    return json.loads(report.read_text()) if report.exists() else {}
 
 
 def policy_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -327,18 +332,15 @@ def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, ini
     Same init, task, demonstrations, epochs, full fine-tuning and evaluation (episodes,
     execution): the pipeline already measured this point, so it is not trained twice.
     """
-    report = paths["base"] / "report.json"
-    if run.exists() or not report.exists() or trainable != "all":
+    r = base_report(paths)
+    if run.exists() or not r or trainable != "all":
         return False
-    r = json.loads(report.read_text())
     settings = r["preset_settings"]
     if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"],
             settings.get("temporal_ensemble") or None, tuple(settings.get("mask_past", ()))) != \
             (task, demos, epochs, eval_episodes, temporal_ensemble or None, tuple(mask_past)):
         return False
-    run.mkdir(parents=True)
-    (run / "finetune").symlink_to((paths["base"] / f"finetune_{init}").resolve(), target_is_directory=True)
-    (run / "eval").symlink_to((paths["base"] / f"eval_{init}").resolve(), target_is_directory=True)
+    _link_point(run, finetune=paths["base"] / f"finetune_{init}", evaluation=paths["base"] / f"eval_{init}")
     return True
 
 
@@ -360,9 +362,9 @@ def reuse_point(run: pathlib.Path, source: pathlib.Path, *, data: Sequence[str |
         return False
     result, summary = json.loads(result_file.read_text()), json.loads(summary_file.read_text())
     payload = load_checkpoint(source / "finetune" / "checkpoint.pt", kind="finetune")
-    same_init = str(init) == "scratch" == result["init"] or (
-        str(init) != "scratch" and result["init"] != "scratch"
-        and pathlib.Path(result["init"]).resolve() == pathlib.Path(init).resolve())
+    inits = (str(init), result["init"])  # "scratch", or a pre-training run's path
+    same_init = inits[0] == inits[1] if "scratch" in inits else \
+        pathlib.Path(inits[0]).resolve() == pathlib.Path(inits[1]).resolve()
     same_data = [pathlib.Path(p).resolve() for p in payload["data"]["paths"]] == [
         pathlib.Path(p).resolve() for p in data]
     if not (same_init and same_data and summary.get("finished") and summary["epochs"] == epochs
@@ -372,10 +374,14 @@ def reuse_point(run: pathlib.Path, source: pathlib.Path, *, data: Sequence[str |
             and (result.get("temporal_ensemble") or None) == (temporal_ensemble or None)
             and tuple(payload.get("mask_past", ())) == tuple(mask_past)):
         return False
-    run.mkdir(parents=True)
-    (run / "finetune").symlink_to((source / "finetune").resolve(), target_is_directory=True)
-    (run / "eval").symlink_to((source / "eval").resolve(), target_is_directory=True)
+    _link_point(run, finetune=source / "finetune", evaluation=source / "eval")
     return True
+
+
+def _link_point(run: pathlib.Path, *, finetune: pathlib.Path, evaluation: pathlib.Path) -> None:
+    run.mkdir(parents=True)
+    (run / "finetune").symlink_to(finetune.resolve(), target_is_directory=True)
+    (run / "eval").symlink_to(evaluation.resolve(), target_is_directory=True)
 
 
 def _model_config(pretrain: pathlib.Path) -> dict[str, Any]:

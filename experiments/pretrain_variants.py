@@ -48,8 +48,7 @@ def main() -> None:
     variants = args.variants or STUDIES.get(args.study)
     if not variants:
         parser.error("--study custom needs --variants")
-    base_report = paths["base"] / "report.json"
-    base_run = json.loads(base_report.read_text()) if base_report.exists() else {}
+    base_run = grid.base_report(paths)
     base_task = base_run.get("task", args.task)
     base_demos = base_run.get("preset_settings", {}).get("demos", args.demos)
     # the base run's own task and demo count keep the original layout: <variant>/finetune, results/<study>/
