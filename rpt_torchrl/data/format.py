@@ -14,43 +14,15 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import tempfile
-from collections.abc import Callable
-from typing import IO, Any
+from typing import Any
 
 import torch
 
+from rpt_torchrl.atomic import write_atomic, write_json_atomic  # noqa: F401  -- re-exported
+from rpt_torchrl.errors import DatasetError  # noqa: F401  -- re-exported
+
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
-
-
-class DatasetError(ValueError):
-    """A directory is not a readable rpt_torchrl dataset; the message says why and what to do."""
-
-
-def write_atomic(path: str | os.PathLike, write: Callable[[IO], None], *, binary: bool = False) -> pathlib.Path:
-    """Calls ``write(file)`` on a temporary file in ``path``'s directory, fsyncs it, then renames.
-
-    A crash leaves either the old file or the new one, never a truncated one.
-    """
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb" if binary else "w") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
-def write_json_atomic(path: pathlib.Path, payload: dict) -> None:
-    """Writes JSON atomically (see :func:`write_atomic`)."""
-    write_atomic(path, lambda f: json.dump(payload, f, indent=1, sort_keys=True))
 
 
 def statistics(tensor: torch.Tensor) -> dict[str, list[float]]:

@@ -10,20 +10,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from rpt_torchrl.data.format import write_atomic
+from rpt_torchrl.atomic import save_torch_atomic as save_atomic  # noqa: F401  -- re-exported
+from rpt_torchrl.errors import CheckpointError
 
 CHECKPOINT_FORMAT = "rpt_torchrl.checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_FILE = "checkpoint.pt"
-
-
-class CheckpointError(ValueError):
-    """A file is not a readable rpt_torchrl training checkpoint; the message says why."""
-
-
-def save_atomic(payload: Any, path: str | os.PathLike) -> pathlib.Path:
-    """``torch.save`` atomically: a crash leaves the old checkpoint or the new one, never a truncated one."""
-    return write_atomic(path, lambda f: torch.save(payload, f), binary=True)
 
 
 def load_checkpoint(path: str | os.PathLike, *, kind: str | None = None) -> dict[str, Any]:

@@ -20,12 +20,13 @@ import logging
 import os
 import pathlib
 import re
-import tempfile
 from collections.abc import Mapping
 from typing import Any
 
 import torch
 
+from rpt_torchrl.atomic import save_torch_atomic
+from rpt_torchrl.errors import CheckpointError
 from rpt_torchrl.vision.vit import ARCHS, HEADS_BY_DIM, ViTArch, ViTEncoder
 
 logger = logging.getLogger(__name__)
@@ -41,10 +42,6 @@ _NAME_HINTS = (  # file-name patterns -> arch, e.g. "..._vit_base.pth", "vitb-ma
     (re.compile(r"vit[_-]?(base|b)(?![a-z])"), "vit_base"),
     (re.compile(r"vit[_-]?(large|l)(?![a-z])"), "vit_large"),
 )
-
-
-class CheckpointError(ValueError):
-    """A checkpoint does not fit the encoder; the message names the keys or fields at fault."""
 
 
 def sha256_file(path: str | os.PathLike) -> str:
@@ -310,15 +307,7 @@ def save_encoder(
         "std": [float(s) for s in std],
         "source": dict(source or {}),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return save_torch_atomic(payload, path)
 
 
 def load_encoder_file(path: str | os.PathLike, *, pool: str | None = None) -> tuple[ViTEncoder, dict[str, Any]]:
