@@ -1,0 +1,144 @@
+"""Intervals for success rates and for the difference between two arms.
+
+An arm's success rate varies with the evaluation layouts *and* with the training run (seed),
+so a headline comparison trains each arm several times and evaluates every run on the same
+layouts. :func:`hierarchical_bootstrap` resamples both levels (training seeds, then layouts);
+:func:`paired_difference` compares two arms on identical layouts, resampling the layouts once
+for both arms (the pairing removes the layouts' shared difficulty from the difference).
+With one training run per arm, :func:`wilson_interval` and :func:`newcombe_difference` are the
+closed-form intervals of a rate and of a difference of two independent rates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = ["hierarchical_bootstrap", "newcombe_difference", "paired_difference", "wilson_interval"]
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, trials: int, *, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95% by default); ``(0, 1)`` for no trials.
+
+    Examples:
+        >>> [round(x, 3) for x in wilson_interval(8, 16)]
+        [0.28, 0.72]
+        >>> wilson_interval(0, 10)[0], round(wilson_interval(10, 10)[1], 6)
+        (0.0, 1.0)
+    """
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def newcombe_difference(successes_a: int, trials_a: int, successes_b: int, trials_b: int, *,
+                        z: float = Z95) -> tuple[float, float, float]:
+    """``rate_a - rate_b`` and its 95% interval by Newcombe's hybrid score method (his method 10).
+
+    For two independent samples; it stays inside ``[-1, 1]`` and behaves at 0% and 100%,
+    where the normal approximation does not. The example is Newcombe's (1998) own: 0.0524 to 0.3339.
+
+    Examples:
+        >>> [round(x, 4) for x in newcombe_difference(56, 70, 48, 80)]
+        [0.2, 0.0524, 0.3339]
+    """
+    if trials_a == 0 or trials_b == 0:
+        raise ValueError(f"both arms need trials; got trials_a={trials_a}, trials_b={trials_b}.")
+    p_a, p_b = successes_a / trials_a, successes_b / trials_b
+    low_a, high_a = wilson_interval(successes_a, trials_a, z=z)
+    low_b, high_b = wilson_interval(successes_b, trials_b, z=z)
+    diff = p_a - p_b
+    low = diff - math.sqrt((p_a - low_a) ** 2 + (high_b - p_b) ** 2)
+    high = diff + math.sqrt((high_a - p_a) ** 2 + (p_b - low_b) ** 2)
+    return diff, max(-1.0, low), min(1.0, high)
+
+
+def _as_outcomes(outcomes: Sequence[Sequence[bool]] | np.ndarray, name: str) -> np.ndarray:
+    array = np.asarray(outcomes, dtype=float)
+    if array.ndim != 2 or array.shape[0] < 1 or array.shape[1] < 1:
+        raise ValueError(f"{name} must be [training seeds, episodes] success flags, at least 1 x 1; "
+                         f"got shape {list(array.shape)}.")
+    return array
+
+
+def hierarchical_bootstrap(outcomes: Sequence[Sequence[bool]] | np.ndarray, *, resamples: int = 10_000,
+                           level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+    """An arm's mean success rate over training seeds and episodes, with a two-level bootstrap interval.
+
+    Each resample draws the training seeds with replacement, then, independently for each drawn
+    seed, its episodes with replacement, so the interval carries both sources of variance.
+
+    Args:
+        outcomes: ``[S, E]`` success flags: ``S`` training seeds, each evaluated on ``E`` episodes.
+
+    Keyword Args:
+        resamples: bootstrap resamples. Defaults to ``10_000``.
+        level: interval coverage. Defaults to ``0.95``.
+        seed: the bootstrap's own random seed (results are reproducible). Defaults to ``0``.
+
+    Returns:
+        ``(rate, low, high)``.
+
+    Examples:
+        >>> flags = [[1] * 30 + [0] * 40, [1] * 40 + [0] * 30, [1] * 35 + [0] * 35]
+        >>> [round(x, 3) for x in hierarchical_bootstrap(flags)]
+        [0.5, 0.405, 0.59]
+    """
+    data = _as_outcomes(outcomes, "outcomes")
+    rng = np.random.default_rng(seed)
+    n_seeds, n_episodes = data.shape
+    seeds = rng.integers(0, n_seeds, size=(resamples, n_seeds))
+    episodes = rng.integers(0, n_episodes, size=(resamples, n_seeds, n_episodes))
+    rates = data[seeds[..., None], episodes].mean(axis=(1, 2))
+    tail = (1 - level) / 2
+    low, high = np.quantile(rates, [tail, 1 - tail])
+    return float(data.mean()), float(low), float(high)
+
+
+def paired_difference(outcomes_a: Sequence[Sequence[bool]] | np.ndarray,
+                      outcomes_b: Sequence[Sequence[bool]] | np.ndarray, *, resamples: int = 10_000,
+                      level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+    """``rate_a - rate_b`` of two arms evaluated on the same episodes (layouts), with a bootstrap interval.
+
+    Column ``e`` of both arrays must be the same evaluation layout. Each resample draws the
+    layouts once for both arms (the pairing), and each arm's training seeds independently.
+
+    Args:
+        outcomes_a, outcomes_b: ``[S_a, E]`` and ``[S_b, E]`` success flags, same ``E`` layouts.
+
+    Keyword Args:
+        resamples: bootstrap resamples. Defaults to ``10_000``.
+        level: interval coverage. Defaults to ``0.95``.
+        seed: the bootstrap's own random seed. Defaults to ``0``.
+
+    Returns:
+        ``(difference, low, high)``.
+
+    Examples:
+        >>> a = [[1] * 50 + [0] * 20] * 3
+        >>> b = [[1] * 30 + [0] * 40] * 3
+        >>> [round(x, 3) for x in paired_difference(a, b)]
+        [0.286, 0.186, 0.4]
+    """
+    a, b = _as_outcomes(outcomes_a, "outcomes_a"), _as_outcomes(outcomes_b, "outcomes_b")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"paired arms must share their episodes; got {a.shape[1]} and {b.shape[1]} episodes: "
+                         "evaluate both on the same seeds.")
+    rng = np.random.default_rng(seed)
+    n_episodes = a.shape[1]
+    layouts = rng.integers(0, n_episodes, size=(resamples, n_episodes))
+    seeds_a = rng.integers(0, a.shape[0], size=(resamples, a.shape[0]))
+    seeds_b = rng.integers(0, b.shape[0], size=(resamples, b.shape[0]))
+    rate_a = a[seeds_a[..., None], layouts[:, None, :]].mean(axis=(1, 2))
+    rate_b = b[seeds_b[..., None], layouts[:, None, :]].mean(axis=(1, 2))
+    tail = (1 - level) / 2
+    low, high = np.quantile(rate_a - rate_b, [tail, 1 - tail])
+    return float(a.mean() - b.mean()), float(low), float(high)
