@@ -1,0 +1,387 @@
+"""Diffusion Policy (Chi et al., 2023) on RPT's inputs: TorchRL's ``DiffusionActor`` and ``DiffusionBCLoss``.
+
+TorchRL's: :class:`~torchrl.modules.DiffusionActor` (a fixed linear-β DDPM whose reverse chain
+runs at inference) and :class:`~torchrl.objectives.DiffusionBCLoss` (ε-prediction MSE). Ours:
+the config, the score network for a flattened chunk, the input adapter
+(:class:`~rpt_torchrl.peers.inputs.PeerInputs`), the TensorDict actor and the loss wrapper that
+feeds ``DiffusionBCLoss`` the fine-tuning batches with the padded chunk steps excluded.
+
+The DDPM samples one flat vector, so a chunk ``[H, A]`` is diffused as ``H·A`` numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import DiffusionActor
+from torchrl.objectives import DiffusionBCLoss, LossModule
+
+from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
+from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid, read_entry
+
+
+MAX_TERMINAL_ALPHA_BAR = 0.01
+"""The most signal ``ᾱ_T`` a schedule may leave at its last step (DDPM's 1000 steps leave 4e-5)."""
+
+
+@dataclasses.dataclass
+class DiffusionConfig:
+    """The diffusion policy's hyper-parameters; the defaults fit a 2-core CPU (~1M weights on 3 × 192-dim latents).
+
+    The paper's (Diffusion Policy, Chi et al. 2023, CNN variant): a 1-D temporal-convolution
+    U-Net with channels ``(256, 512, 1024)``, FiLM conditioning, a 128-dim step embedding and
+    100 DDPM steps with a squared-cosine schedule (TorchRL's DDPM is linear-β only). Here the
+    score network is a residual MLP with FiLM conditioning (:class:`ChunkScoreNetwork`).
+
+    The schedule must end in noise, since the reverse chain starts from ``N(0, I)``: the
+    config refuses ``ᾱ_T = ∏(1 - β_t) > 0.01``. ``DiffusionActor``'s own defaults (β from
+    ``1e-4`` to ``0.02``) are DDPM's 1000-step schedule; over 100 steps they leave
+    ``ᾱ_T ≈ 0.36`` (the last noised chunk still 60% signal). The defaults here are that
+    schedule compressed to 100 steps (β × 1000 / 100), ``ᾱ_T ≈ 2e-5``.
+
+    Attributes:
+        num_steps: DDPM steps, for training and for the reverse chain. Defaults to ``100``.
+        beta_start: first β of the linear schedule. Defaults to ``1e-3``.
+        beta_end: last β. Defaults to ``0.2``.
+        hidden_dim: width of the score network. Defaults to ``256``.
+        num_blocks: residual FiLM blocks. Defaults to ``3``.
+        time_embed_dim: size of the sinusoidal step embedding (even). Defaults to ``64``.
+        dropout: dropout inside each block. Defaults to ``0.0``.
+
+    Examples:
+        >>> DiffusionConfig().terminal_alpha_bar < 1e-4
+        True
+        >>> DiffusionConfig(beta_start=1e-4, beta_end=0.02)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: num_steps=100, beta 0.0001..0.02 end the forward process at alpha_bar=0.364, not in noise ...
+        >>> DiffusionConfig(beta_start=0.1, beta_end=0.01)
+        Traceback (most recent call last):
+        ...
+        ValueError: need 0 < beta_start <= beta_end < 1; got beta_start=0.1, beta_end=0.01.
+    """
+
+    num_steps: int = 100
+    beta_start: float = 1e-3
+    beta_end: float = 0.2
+    hidden_dim: int = 256
+    num_blocks: int = 3
+    time_embed_dim: int = 64
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_positive(num_steps=self.num_steps, hidden_dim=self.hidden_dim, num_blocks=self.num_blocks,
+                       time_embed_dim=self.time_embed_dim)
+        if not 0.0 < self.beta_start <= self.beta_end < 1.0:
+            raise ValueError(f"need 0 < beta_start <= beta_end < 1; got beta_start={self.beta_start}, "
+                             f"beta_end={self.beta_end}.")
+        if self.terminal_alpha_bar > MAX_TERMINAL_ALPHA_BAR:
+            raise ValueError(f"num_steps={self.num_steps}, beta {self.beta_start}..{self.beta_end} end the forward "
+                             f"process at alpha_bar={self.terminal_alpha_bar:.3g}, not in noise (the reverse chain "
+                             f"starts from N(0, I)): raise beta_end or num_steps until it is <= "
+                             f"{MAX_TERMINAL_ALPHA_BAR}.")
+        if self.time_embed_dim % 2:
+            raise ValueError(f"time_embed_dim={self.time_embed_dim} must be even (sin and cos halves).")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1); got {self.dropout}.")
+
+    @property
+    def terminal_alpha_bar(self) -> float:
+        """``ᾱ_T``: the signal left in the last noised chunk (``sqrt(ᾱ_T)`` of it)."""
+        betas = torch.linspace(self.beta_start, self.beta_end, self.num_steps, dtype=torch.float64)
+        return float(torch.prod(1.0 - betas))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready fields (for checkpoints)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, fields: dict[str, Any]) -> DiffusionConfig:
+        """The inverse of :meth:`to_dict`; unknown fields are an error that names them."""
+        unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown DiffusionConfig fields {unknown}.")
+        return cls(**fields)
+
+
+def step_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding ``[…, dim]`` of diffusion steps ``t`` ``[…, 1]`` (as in DDPM).
+
+    Examples:
+        >>> step_embedding(torch.zeros(3, 1), 4).tolist()[0]
+        [0.0, 0.0, 1.0, 1.0]
+    """
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    angles = t.float() * freqs
+    return torch.cat([angles.sin(), angles.cos()], -1).to(t.dtype)
+
+
+class _FiLMBlock(nn.Module):
+    """``h + MLP(LayerNorm(h) · (1 + scale) + shift)``, scale and shift from the conditioning."""
+
+    def __init__(self, dim: int, cond_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False)
+        self.film = nn.Linear(cond_dim, 2 * dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Dropout(dropout), nn.Linear(dim, dim))
+        nn.init.zeros_(self.mlp[-1].weight)  # each block starts as the identity: stable early training
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, shift = self.film(cond).chunk(2, -1)
+        return h + self.mlp(self.norm(h) * (1 + scale) + shift)
+
+
+class ChunkScoreNetwork(nn.Module):
+    """The noise predictor ``DiffusionActor`` calls: ``(noisy chunk ‖ observation ‖ t) → ε``.
+
+    ``DiffusionActor`` and ``DiffusionBCLoss`` concatenate the noisy flat chunk ``[…, H·A]``,
+    the observation ``[…, obs_dim]`` and the raw step ``t`` ``[…, 1]``; this splits them again,
+    embeds ``t`` sinusoidally (a raw integer up to ``num_steps`` is a poor MLP input) and
+    conditions residual blocks on (observation, step) with FiLM.
+
+    Keyword Args:
+        chunk_dim: ``H·A``.
+        obs_dim: the flat observation size.
+        hidden_dim: width. Defaults to ``256``.
+        num_blocks: residual blocks. Defaults to ``3``.
+        time_embed_dim: step-embedding size. Defaults to ``64``.
+        dropout: dropout in the blocks. Defaults to ``0.0``.
+
+    Examples:
+        >>> net = ChunkScoreNetwork(chunk_dim=10, obs_dim=6, hidden_dim=32, num_blocks=1)
+        >>> net(torch.randn(4, 10 + 6 + 1)).shape
+        torch.Size([4, 10])
+    """
+
+    def __init__(self, *, chunk_dim: int, obs_dim: int, hidden_dim: int = 256, num_blocks: int = 3,
+                 time_embed_dim: int = 64, dropout: float = 0.0) -> None:
+        super().__init__()
+        check_positive(chunk_dim=chunk_dim, obs_dim=obs_dim, hidden_dim=hidden_dim, num_blocks=num_blocks,
+                       time_embed_dim=time_embed_dim)
+        self.chunk_dim, self.obs_dim, self.time_embed_dim = chunk_dim, obs_dim, time_embed_dim
+        self.cond = nn.Sequential(nn.Linear(obs_dim + time_embed_dim, hidden_dim), nn.SiLU(),
+                                  nn.Linear(hidden_dim, hidden_dim))
+        self.inp = nn.Linear(chunk_dim, hidden_dim)
+        self.blocks = nn.ModuleList(_FiLMBlock(hidden_dim, hidden_dim, dropout) for _ in range(num_blocks))
+        self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, chunk_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[-1] != self.chunk_dim + self.obs_dim + 1:
+            raise ValueError(f"score-network input of size {x.shape[-1]}: expected chunk {self.chunk_dim} + "
+                             f"observation {self.obs_dim} + step 1.")
+        noisy, observation, t = x.split([self.chunk_dim, self.obs_dim, 1], -1)
+        cond = self.cond(torch.cat([observation, step_embedding(t, self.time_embed_dim)], -1))
+        h = self.inp(noisy)
+        for block in self.blocks:
+            h = block(h, cond)
+        return self.out(h)
+
+
+class DiffusionChunkNet(nn.Module):
+    """The diffusion policy as a plain module: RPT's current-step inputs → absolute action chunk.
+
+    ``inputs`` (ours) standardizes and flattens the latents and state; ``diffusion`` is TorchRL's
+    :class:`~torchrl.modules.DiffusionActor` over the flat standardized chunk ``H·A`` with a
+    :class:`ChunkScoreNetwork`.
+
+    Noise: a forward pass runs the DDPM reverse chain, which draws from torch's global RNG
+    (one ``randn`` of ``[N, H·A]`` to start and one per step): the same seed
+    (``torch.manual_seed``), inputs and batch give the same chunk; each call otherwise samples
+    a new one. Under :func:`tensordict.nn.set_interaction_type` ``("deterministic")`` the chain
+    starts from zeros and adds no noise (repeatable without seeding, but not a sample).
+
+    Args:
+        config: the hyper-parameters. Defaults to ``None`` (:class:`DiffusionConfig`'s).
+
+    Keyword Args:
+        latent_dim: one camera latent's size.
+        n_cams: cameras per step.
+        state_dim: state size. Defaults to ``8``.
+        action_dim: action size. Defaults to ``8``.
+        chunk_size: actions per prediction ``H``. Defaults to ``16`` (RPT's).
+
+    Examples:
+        >>> net = DiffusionChunkNet(DiffusionConfig(num_steps=10, beta_end=0.8, hidden_dim=16, num_blocks=1),
+        ...                         latent_dim=4, n_cams=3, chunk_size=5)
+        >>> latent, state = torch.randn(2, 1, 3, 4), torch.randn(2, 1, 8)
+        >>> _ = torch.manual_seed(0); a = net(latent, state)
+        >>> _ = torch.manual_seed(0); b = net(latent, state)
+        >>> a.shape, torch.equal(a, b)
+        (torch.Size([2, 5, 8]), True)
+    """
+
+    def __init__(self, config: DiffusionConfig | None = None, *, latent_dim: int, n_cams: int,
+                 state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM, chunk_size: int = 16) -> None:
+        super().__init__()
+        check_positive(chunk_size=chunk_size)
+        self.config = config or DiffusionConfig()
+        self.chunk_size = chunk_size
+        self.inputs = PeerInputs(latent_dim=latent_dim, n_cams=n_cams, state_dim=state_dim, action_dim=action_dim)
+        c = self.config
+        score = ChunkScoreNetwork(chunk_dim=chunk_size * action_dim, obs_dim=self.inputs.obs_dim,
+                                  hidden_dim=c.hidden_dim, num_blocks=c.num_blocks, time_embed_dim=c.time_embed_dim,
+                                  dropout=c.dropout)
+        self.diffusion = DiffusionActor(action_dim=chunk_size * action_dim, score_network=score,
+                                        num_steps=c.num_steps, beta_start=c.beta_start, beta_end=c.beta_end)
+
+    def forward(self, latent: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """A sampled absolute chunk ``[*B, H, A]`` from windows ``[*B, T, n_cams, D]``, ``[*B, T, S]``."""
+        observation = self.inputs(latent, state)
+        batch = observation.shape[:-1]
+        flat = self.diffusion(TensorDict({"observation": observation}, batch)).get("action")
+        return self.inputs.denormalize_actions(flat.unflatten(-1, (self.chunk_size, self.inputs.action_dim)))
+
+
+class DiffusionChunkActor(TensorDictModuleBase):
+    """The TensorDict actor of :class:`DiffusionChunkNet`: reads RPT's context, writes RPT's chunk.
+
+    Reads the windows at ``latent_key`` and ``state_key`` (their last step) and writes a
+    sampled absolute chunk at ``chunk_key`` ``[*B, H, A]``, so it runs under
+    :func:`~rpt_torchrl.policy.make_policy`. Sampling draws from torch's global RNG (see
+    :class:`DiffusionChunkNet`): seed torch for a repeatable rollout. Under
+    ``MultiStepActorWrapper`` only the envs that re-plan are queried, so a seeded batched
+    rollout is repeatable as a whole, not env by env.
+
+    Args:
+        net: the module to run.
+
+    Keyword Args:
+        latent_key: the latent window. Defaults to ``("context", "latent")``.
+        state_key: the state window. Defaults to ``("context", "state")``.
+        chunk_key: where the chunk is written. Defaults to ``("vla_action", "chunk")``.
+
+    Examples:
+        >>> net = DiffusionChunkNet(DiffusionConfig(num_steps=10, beta_end=0.8, hidden_dim=16, num_blocks=1),
+        ...                         latent_dim=4, n_cams=3, chunk_size=5)
+        >>> td = TensorDict({"context": {"latent": torch.randn(2, 4, 3, 4), "state": torch.randn(2, 4, 8)}}, [2])
+        >>> DiffusionChunkActor(net)(td)["vla_action", "chunk"].shape
+        torch.Size([2, 5, 8])
+    """
+
+    method = "diffusion"
+
+    def __init__(self, net: DiffusionChunkNet, *, latent_key: NestedKey = CONTEXT_LATENT_KEY,
+                 state_key: NestedKey = CONTEXT_STATE_KEY, chunk_key: NestedKey = CHUNK_KEY) -> None:
+        super().__init__()
+        self.net = net
+        self.in_keys = [latent_key, state_key]
+        self.out_keys = [chunk_key]
+
+    @property
+    def chunk_size(self) -> int:
+        return self.net.chunk_size
+
+    @property
+    def config(self) -> DiffusionConfig:
+        return self.net.config
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        latent, state = (read_entry(tensordict, key, reader=type(self).__name__) for key in self.in_keys)
+        tensordict.set(self.out_keys[0], self.net(latent, state))
+        return tensordict
+
+
+class DiffusionChunkLoss(LossModule):
+    """TorchRL's :class:`~torchrl.objectives.DiffusionBCLoss` on RPT's fine-tuning batches.
+
+    Consumes the batches of :func:`~rpt_torchrl.train.windows.context_windows` as they are:
+    the context windows, the absolute target chunk ``("vla_action", "chunk")`` ``[*B, H, A]``
+    and ``action_is_pad`` ``[*B, H]``. Targets are standardized with the actor's action
+    statistics and flattened; ``DiffusionBCLoss`` noises them at a random step and scores the
+    ε-prediction of the actor's own score network (parameters shared, not copied).
+
+    Padding: ``DiffusionBCLoss`` takes no mask, so it runs with ``reduction="none"`` and the
+    per-entry squared errors of padded steps are left out of the mean (sum over valid entries /
+    their count, as TorchRL's ``BCLoss`` with ``pad_mask``). Padded steps are also replaced by
+    the last valid action before noising (what ``ActionChunkTransform`` writes there anyway),
+    since the score network sees the whole noisy chunk: what a padded step holds cannot change
+    the loss.
+
+    Output: ``"loss_diffusion_bc"``, the objective (the only entry). The input is never
+    written to. The step ``t`` and the noise come from torch's global RNG.
+
+    Args:
+        actor: the :class:`DiffusionChunkActor` to train.
+
+    Examples:
+        >>> from rpt_torchrl.peers import unit_statistics
+        >>> net = DiffusionChunkNet(DiffusionConfig(num_steps=10, beta_end=0.8, hidden_dim=16, num_blocks=1),
+        ...                         latent_dim=4, n_cams=3, chunk_size=5)
+        >>> net.inputs.set_statistics(unit_statistics(latent_dim=4))
+        >>> loss = DiffusionChunkLoss(DiffusionChunkActor(net))
+        >>> batch = TensorDict({"context": {"latent": torch.randn(2, 1, 3, 4), "state": torch.randn(2, 1, 8)},
+        ...                     "vla_action": {"chunk": torch.randn(2, 5, 8)},
+        ...                     "action_is_pad": torch.zeros(2, 5, dtype=torch.bool)}, [2])
+        >>> loss(batch)["loss_diffusion_bc"].backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """The entries read from a batch.
+
+        Attributes:
+            latent: the latent window. Defaults to ``("context", "latent")``.
+            state: the state window. Defaults to ``("context", "state")``.
+            chunk: the absolute target chunk. Defaults to ``("vla_action", "chunk")``.
+            pad: the padding mask (``None``, or absent from a batch: nothing is padded).
+                Defaults to ``"action_is_pad"``.
+        """
+
+        latent: NestedKey = CONTEXT_LATENT_KEY
+        state: NestedKey = CONTEXT_STATE_KEY
+        chunk: NestedKey = CHUNK_KEY
+        pad: NestedKey | None = ACTION_IS_PAD_KEY
+
+    default_keys = _AcceptedKeys
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator
+
+    def __init__(self, actor: DiffusionChunkActor) -> None:
+        super().__init__()
+        self.inputs = actor.net.inputs  # shared: the statistics are the actor's
+        # The actor's modules are not the loss's submodules (TorchRL keeps a loss's networks outside its
+        # registry): kept here so that train()/eval() on the loss reach their dropout too.
+        self.__dict__["_actor"] = actor
+        self.chunk_size = actor.chunk_size
+        self.bc_loss = DiffusionBCLoss(actor.net.diffusion, reduction="none")
+
+    def train(self, mode: bool = True) -> DiffusionChunkLoss:
+        super().train(mode)
+        self._actor.train(mode)
+        return self
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [k for k in (keys.latent, keys.state, keys.chunk, keys.pad) if k is not None]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return ["loss_diffusion_bc"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        keys, reader = self.tensor_keys, type(self).__name__
+        observation = self.inputs(read_entry(tensordict, keys.latent, reader=reader),
+                                  read_entry(tensordict, keys.state, reader=reader))
+        target = self.inputs.normalize_actions(read_entry(tensordict, keys.chunk, reader=reader))
+        is_pad = tensordict.get(keys.pad, None) if keys.pad is not None else None
+        if is_pad is None:
+            is_pad = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
+        target = hold_last_valid(target, is_pad)
+        batch = observation.shape[:-1]
+        inner = TensorDict({"observation": observation, "action": target.flatten(-2)}, batch)
+        per_entry = self.bc_loss(inner)["loss_diffusion_bc"]  # [*B, H·A]
+        valid = (~is_pad).unsqueeze(-1).expand(target.shape).flatten(-2)
+        loss = self._reduce_loss(per_entry, mask=valid, reduction="mean")
+        return TensorDict({"loss_diffusion_bc": loss}, [])

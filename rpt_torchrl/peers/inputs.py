@@ -1,0 +1,161 @@
+"""What the peer arms share with RPT: the current step of its context, standardized and flat.
+
+ACT and the diffusion policy read one flat observation vector. :class:`PeerInputs` makes it
+from the same entries RPT reads (the frozen camera latents and the state at the current step
+of ``("context", …)``) with the dataset's statistics, and maps standardized action chunks back
+to absolute joint targets. Its statistics are buffers, so they travel in the state dict.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from rpt_torchrl.keys import ACTION_DIM, STATE_DIM
+from rpt_torchrl.models.normalization import Standardizer
+
+STATISTICS = ("latent", "state", "action")
+"""The entries a peer's statistics must hold, each ``{"mean", "std"}``."""
+
+
+def check_positive(**values: int) -> None:
+    """Raises ``ValueError`` naming any value that is not an int >= 1."""
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1; got {value!r}.")
+
+
+def read_entry(tensordict: TensorDictBase, key: NestedKey, *, reader: str) -> torch.Tensor:
+    """``tensordict[key]``, or a ``KeyError`` naming the whole key and who needed it.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> try:
+        ...     read_entry(TensorDict({"a": torch.zeros(1)}, []), ("context", "state"), reader="MyActor")
+        ... except KeyError as error:
+        ...     print(error.args[0])
+        MyActor reads ('context', 'state'), which the input does not hold (its entries: ['a']).
+    """
+    value = tensordict.get(key, None)
+    if value is None:
+        present = sorted(tensordict.keys(True, True), key=str)
+        raise KeyError(f"{reader} reads {key!r}, which the input does not hold (its entries: {present}).")
+    return value
+
+
+def unit_statistics(*, latent_dim: int, state_dim: int = STATE_DIM,
+                    action_dim: int = ACTION_DIM) -> dict[str, dict[str, torch.Tensor]]:
+    """Zero-mean, unit-std statistics (the identity standardization), for examples and tests.
+
+    Examples:
+        >>> stats = unit_statistics(latent_dim=4)
+        >>> sorted(stats), stats["latent"]["std"].tolist()
+        (['action', 'latent', 'state'], [1.0, 1.0, 1.0, 1.0])
+    """
+    dims = {"latent": latent_dim, "state": state_dim, "action": action_dim}
+    return {name: {"mean": torch.zeros(dim), "std": torch.ones(dim)} for name, dim in dims.items()}
+
+
+def hold_last_valid(chunk: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
+    """``chunk`` ``[*B, H, A]`` with every padded step replaced by the last valid step before it.
+
+    ``ActionChunkTransform`` already pads this way; enforcing it makes whatever a padded step
+    holds irrelevant to a model that reads the whole chunk (ACT's CVAE encoder, the noised
+    chunk of the diffusion policy). A chunk padded from its first step keeps step 0.
+
+    Examples:
+        >>> chunk = torch.arange(4.0).view(1, 4, 1)
+        >>> hold_last_valid(chunk, torch.tensor([[False, True, False, True]])).flatten().tolist()
+        [0.0, 0.0, 2.0, 2.0]
+    """
+    steps = torch.arange(chunk.shape[-2], device=chunk.device).expand(is_pad.shape)
+    source = torch.where(is_pad, torch.zeros_like(steps), steps).cummax(-1).values
+    return chunk.gather(-2, source[..., None].expand(chunk.shape))
+
+
+class PeerInputs(nn.Module):
+    """Current-step latents and state of an RPT context → one standardized observation vector.
+
+    Reads the last step of a latent window ``[*B, T, n_cams, D]`` and a state window
+    ``[*B, T, S]`` (``T >= 1``; the peers condition on the current step only) and returns
+    ``[*B, n_cams * D + S]``: latents standardized per dimension with one statistic shared by
+    the cameras (as RPT's tokenizer does), the state per dimension, cameras in token order.
+    It also holds the action statistics: :meth:`normalize_actions` gives the training targets,
+    :meth:`denormalize_actions` the absolute joint targets. The identity until
+    :meth:`set_statistics`; the statistics are buffers saved in the state dict.
+
+    Keyword Args:
+        latent_dim: ``D``, one camera latent's size (the vision encoder's ``embed_dim``).
+        n_cams: cameras per step.
+        state_dim: ``S``. Defaults to ``8``.
+        action_dim: size of one action. Defaults to ``8``.
+
+    Examples:
+        >>> inputs = PeerInputs(latent_dim=4, n_cams=3)
+        >>> inputs.set_statistics(unit_statistics(latent_dim=4))
+        >>> inputs(torch.randn(2, 5, 3, 4), torch.randn(2, 5, 8)).shape
+        torch.Size([2, 20])
+    """
+
+    def __init__(self, *, latent_dim: int, n_cams: int, state_dim: int = STATE_DIM,
+                 action_dim: int = ACTION_DIM) -> None:
+        super().__init__()
+        check_positive(latent_dim=latent_dim, n_cams=n_cams, state_dim=state_dim, action_dim=action_dim)
+        self.latent_dim, self.n_cams, self.state_dim, self.action_dim = latent_dim, n_cams, state_dim, action_dim
+        self.latent_norm = Standardizer(latent_dim)
+        self.state_norm = Standardizer(state_dim)
+        self.action_norm = Standardizer(action_dim)
+
+    @property
+    def obs_dim(self) -> int:
+        """Size of the flat observation vector: ``n_cams * latent_dim + state_dim``."""
+        return self.n_cams * self.latent_dim + self.state_dim
+
+    @property
+    def statistics_set(self) -> bool:
+        """Whether all three statistics were set (or loaded from a state dict)."""
+        return all(bool(n.is_set) for n in (self.latent_norm, self.state_norm, self.action_norm))
+
+    def set_statistics(self, statistics: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
+        """Sets the standardization from ``{"latent"|"state"|"action": {"mean", "std"}}``.
+
+        The dataset statistics of :func:`~rpt_torchrl.train.pretrain.input_statistics`: latents
+        over cameras too (``[D]``), states ``[S]``, actions ``[A]``. All three are required, so
+        a peer never runs half-standardized.
+        """
+        missing = [name for name in STATISTICS if name not in statistics]
+        unknown = sorted(set(statistics) - set(STATISTICS))
+        if missing or unknown:
+            raise ValueError(f"statistics need exactly {list(STATISTICS)}; missing {missing}, unknown {unknown}.")
+        for name in STATISTICS:
+            getattr(self, f"{name}_norm").set_statistics(mean=statistics[name]["mean"], std=statistics[name]["std"])
+
+    def forward(self, latent: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The flat standardized observation ``[*B, obs_dim]`` at the windows' last step."""
+        if latent.dim() < 3 or tuple(latent.shape[-2:]) != (self.n_cams, self.latent_dim):
+            raise ValueError(f"latent window of shape {tuple(latent.shape)}: expected [*B, T, {self.n_cams}, "
+                             f"{self.latent_dim}] (T steps of {self.n_cams} camera latents).")
+        if state.dim() < 2 or state.shape[-1] != self.state_dim:
+            raise ValueError(f"state window of shape {tuple(state.shape)}: expected [*B, T, {self.state_dim}].")
+        latent, state = latent[..., -1, :, :], state[..., -1, :]
+        if latent.shape[:-2] != state.shape[:-1]:
+            raise ValueError(f"latent window {tuple(latent.shape)} and state window {tuple(state.shape)} have "
+                             "different batch dimensions.")
+        latent = self.latent_norm(latent).flatten(-2)
+        return torch.cat([latent, self.state_norm(state)], -1)
+
+    def normalize_actions(self, chunk: torch.Tensor) -> torch.Tensor:
+        """Absolute actions ``[…, action_dim]`` → standardized (the training targets)."""
+        return self.action_norm(chunk)
+
+    def denormalize_actions(self, chunk: torch.Tensor) -> torch.Tensor:
+        """Standardized actions ``[…, action_dim]`` → absolute joint targets."""
+        return self.action_norm.denormalize(chunk)
+
+    def extra_repr(self) -> str:
+        return (f"latent_dim={self.latent_dim}, n_cams={self.n_cams}, state_dim={self.state_dim}, "
+                f"action_dim={self.action_dim}")
