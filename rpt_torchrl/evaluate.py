@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import os
 import pathlib
 import time
@@ -12,31 +11,14 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from rpt_torchrl.data.format import write_json_atomic
+from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.keys import CAMERAS, EPISODE_KEY, SUCCESS_KEY, image_key
+from rpt_torchrl.stats import wilson_interval
 
 log = logging.getLogger(__name__)
 
 EVAL_SEED = 1_000_000
 """Default base seed of evaluation episodes: far from collection seeds, so layouts are unseen."""
-
-
-def wilson_interval(successes: int, trials: int, *, z: float = 1.959964) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (95% by default); ``(0, 1)`` for no trials.
-
-    Examples:
-        >>> [round(x, 3) for x in wilson_interval(8, 16)]
-        [0.28, 0.72]
-        >>> wilson_interval(0, 10)[0], round(wilson_interval(10, 10)[1], 6)
-        (0.0, 1.0)
-    """
-    if trials == 0:
-        return 0.0, 1.0
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_episodes: int = 0,
@@ -46,6 +28,7 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_epis
     ``video_episodes`` (``{id: [step frames {camera: HxWx3}]}``)."""
     from tqdm.auto import tqdm
 
+    # Not torchrl's Collector (nor Evaluator, built on it): on ParallelEnv its carrier drops the policy's state.
     results: dict[int, dict[str, Any]] = {}
     frames: dict[int, list] = {}
     running: dict[int, dict[str, Any]] = {}
@@ -116,7 +99,7 @@ def evaluate(
     """
     from rpt_torchrl.data.format import read_meta
     from rpt_torchrl.policy import batched_policy_env, make_policy
-    from rpt_torchrl.train.finetune import load_actor
+    from rpt_torchrl.train.finetune import actor_inputs, load_actor
     from rpt_torchrl.vision import load_encoder
     from rpt_torchrl.viz import save_gif, side_by_side
 
@@ -136,9 +119,9 @@ def evaluate(
         raise ValueError(f"evaluation seeds {seed}..{seed + episodes - 1} overlap the training demonstrations' seeds "
                          f"(e.g. {clash[:5]}): choose another --seed.")
     image_size = metas[0].get("image_size", loaded.get("image_size", 64))
-    cameras = tuple(actor.config.cameras)
+    cameras, context_length = actor_inputs(payload)
     env = batched_policy_env(task, num_envs=min(workers, episodes), episodes=episodes, seed=seed, parallel=parallel,
-                             encoder=vision, context_length=actor.config.context_length, cameras=cameras,
+                             encoder=vision, context_length=context_length, cameras=cameras,
                              image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"])
     policy = make_policy(actor, chunk_size=actor.chunk_size, replan_interval=replan_interval,
                          temporal_ensemble=temporal_ensemble)
@@ -160,7 +143,8 @@ def evaluate(
         clip = side_by_side({c: [f[c] for f in steps] for c in cameras})
         videos.append(str(save_gif(clip, out / f"episode_{ep:04d}.gif")))
     result = {
-        "task": task, "policy": str(pathlib.Path(policy_run).resolve()), "init": payload["init"],
+        "task": task, "policy": str(pathlib.Path(policy_run).resolve()), "method": payload.get("method", "rpt"),
+        "init": payload["init"],
         "trainable": str(payload["trainable"]), "episodes": len(records), "successes": successes,
         "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
         "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,

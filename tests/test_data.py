@@ -1,5 +1,6 @@
 """Collection into datasets, loading as replay buffers, windows, statistics, resume."""
 
+import importlib
 import json
 import os
 import signal
@@ -11,13 +12,13 @@ import pytest
 import torch
 
 from rpt_torchrl.data import CollectConfig, DatasetError, collect, load_dataset, read_meta
-from rpt_torchrl.keys import image_key
+from rpt_torchrl.keys import ACTION_KEY, image_key
 
 
 @pytest.fixture(scope="module")
 def state_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("pick_state")
-    collect(CollectConfig("pick", 6, from_pixels=False, shard_episodes=2), out, command="test", progress=False)
+    collect(CollectConfig("pick", 6, from_pixels=False), out, command="test", progress=False)
     return out
 
 
@@ -114,7 +115,7 @@ class TestSafety:
         assert _episodes_are_contiguous(data)[0]
 
     def test_other_config_is_refused(self, state_dataset):
-        with pytest.raises(DatasetError, match="seed=0.*seed=5"):
+        with pytest.raises(DatasetError, match=r"other settings \(seed: recorded 0, asked 5\): use another --out"):
             collect(CollectConfig("pick", 6, from_pixels=False, seed=5), state_dataset, progress=False)
 
     def test_not_a_dataset(self, tmp_path):
@@ -150,6 +151,103 @@ class TestSafety:
             CollectConfig("pick", 3, cameras=("top",))
 
 
+def _same_data(a, b):
+    """Two dataset directories hold the same episodes, rows and values (tensor by tensor)."""
+    ma, mb = read_meta(a), read_meta(b)
+    assert ma["episodes"] == mb["episodes"] and ma["statistics"] == mb["statistics"]
+    da, db = load_dataset(a).storage[:], load_dataset(b).storage[:]
+    assert set(da.keys(True, True)) == set(db.keys(True, True))
+    for key in da.keys(True, True):
+        assert torch.equal(da[key], db[key]), key
+
+
+class TestInterrupt:
+    """Every finished episode is on disk as it completes; Ctrl-C ends with one line, and a rerun finishes."""
+
+    def test_ctrl_c_keeps_the_finished_episodes_and_a_rerun_completes(self, state_dataset, tmp_path, capsys,
+                                                                       monkeypatch):
+        collect_module = importlib.import_module("rpt_torchrl.data.collect")  # the name `collect` is the function
+        from rpt_torchrl.cli import main
+
+        update, kept = collect_module._Progress.update, []
+
+        def ctrl_c_after_four(self, stored, steps, success):
+            update(self, stored, steps, success)
+            kept.extend([True] * stored)
+            if len(kept) == 4:  # the 4th episode is stored: the user presses Ctrl-C now
+                raise KeyboardInterrupt
+
+        out = tmp_path / "ds"
+        argv = ["collect", "--task", "pick", "--episodes", "6", "--out", str(out), "--cameras", "", "--quiet"]
+        monkeypatch.setattr(collect_module._Progress, "update", ctrl_c_after_four)
+        try:
+            code = main(argv)
+        except KeyboardInterrupt:
+            pytest.fail("Ctrl-C escaped `rpt-torchrl collect` as a traceback")
+        lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert code == 130
+        assert lines == [f"rpt-torchrl collect: interrupted: 4 of 6 episodes kept in {out}; "
+                         "rerun the same command to finish"]
+        shards = [s for s in (out / "partial").glob("shard-*") if (s / "data" / "meta.json").exists()]
+        assert len(shards) == 4
+        with pytest.raises(DatasetError, match="interrupted"):
+            load_dataset(out)
+
+        monkeypatch.setattr(collect_module._Progress, "update", update)
+        assert main(argv) == 0
+        _same_data(out, state_dataset)  # exactly what the uninterrupted `collect` of the fixture stored
+        assert not (out / "partial").exists()
+
+    def test_killed_between_meta_json_and_cleanup_stores_nothing_twice(self, tmp_path, monkeypatch):
+        import shutil
+
+        collect_module = importlib.import_module("rpt_torchrl.data.collect")  # the name `collect` is the function
+
+        config = CollectConfig("destack", 2, from_pixels=False)
+        reference = collect(config, tmp_path / "ref", progress=False)
+
+        class KilledBeforePartialIsRemoved:
+            @staticmethod
+            def rmtree(path, *args, **kwargs):
+                if path.name == "partial":
+                    raise KeyboardInterrupt  # meta.json is written, partial/ is still there
+                return shutil.rmtree(path, *args, **kwargs)
+
+        monkeypatch.setattr(collect_module, "shutil", KilledBeforePartialIsRemoved)
+        with pytest.raises(KeyboardInterrupt) as interrupted:
+            collect(config, tmp_path / "ds", progress=False)
+        monkeypatch.undo()
+        assert (tmp_path / "ds" / "partial").exists()
+        again = collect(config, tmp_path / "ds", progress=False)
+        assert again["episodes"] == reference["episodes"] and again["num_steps"] == reference["num_steps"]
+        _same_data(tmp_path / "ds", tmp_path / "ref")
+        assert not (tmp_path / "ds" / "partial").exists()
+        assert str(interrupted.value).startswith("interrupted: 2 of 2 episodes kept in ")
+
+    def test_out_is_a_file(self, tmp_path, capsys):
+        from rpt_torchrl.cli import main
+
+        path = tmp_path / "notes.txt"
+        path.write_text("not a dataset")
+        code = main(["collect", "--task", "pick", "--episodes", "1", "--out", str(path), "--cameras", "", "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1
+        assert err.startswith("rpt-torchrl collect: error: --out") and "is an existing file" in err
+        assert path.read_text() == "not a dataset"
+
+
+def test_stored_rows_follow_the_vla_schema(state_dataset):
+    """TorchRL's VLA schema check accepts our rows (RPT has no language instruction) and flags bad actions."""
+    from torchrl.data.vla import validate_vla_tensordict
+
+    data = load_dataset(state_dataset).storage[:]
+    assert validate_vla_tensordict(data, require_instruction=False) == []
+    bad = data[:4].to_tensordict()
+    bad[ACTION_KEY][0, 0] = float("nan")
+    assert validate_vla_tensordict(bad, require_instruction=False, raise_on_error=False) == [
+        "non-finite values in action at key 'action'"]
+
+
 @pytest.mark.slow
 def test_kill_and_resume(tmp_path):
     out = tmp_path / "ds"
@@ -158,7 +256,7 @@ def test_kill_and_resume(tmp_path):
     env = dict(os.environ)
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    # Kill once at least one shard (8 episodes) is safely on disk, mid-way through the rest.
+    # Kill once at least one episode is safely on disk (each is its own shard), mid-way through the rest.
     while time.time() < deadline and not list((out / "partial").glob("shard-000000")):
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)

@@ -57,6 +57,55 @@ class TestSpecs:
         assert ("observation", "image") not in env.observation_spec.keys(True)
 
 
+    def test_episode_seeder_specs(self):
+        from rpt_torchrl.data import EpisodeSeeder
+
+        env = make_env("pick", from_pixels=False).append_transform(EpisodeSeeder([3, 5], seed=10))
+        check_env_specs(env)
+        assert env.observation_spec["episode"].dtype == torch.int64
+        assert [int(env.reset()["episode"]) for _ in range(3)][-1] < 0  # ids exhausted: surplus
+        serial = SerialEnv(2, [functools.partial(_seeded_env, [w]) for w in (0, 1)])
+        check_env_specs(serial)
+        serial.close()
+
+
+def _seeded_env(ids):
+    from rpt_torchrl.data import EpisodeSeeder
+
+    return make_env("pick", from_pixels=False).append_transform(EpisodeSeeder(ids, seed=0))
+
+
+class TestVLASchema:
+    """Our keys are TorchRL's VLA schema (``torchrl.data.vla``) where they mean the same thing."""
+
+    def test_keys_come_from_the_schema_with_their_on_disk_values(self):
+        from torchrl.data import vla
+
+        from rpt_torchrl import keys
+
+        for ours, theirs in (("OBSERVATION", "OBSERVATION_KEY"), ("IMAGE_KEY", "IMAGE_KEY"),
+                             ("STATE_KEY", "STATE_KEY"), ("ACTION_KEY", "ACTION_KEY"),
+                             ("CHUNK_KEY", "ACTION_CHUNK_KEY"), ("ACTION_IS_PAD_KEY", "ACTION_IS_PAD_KEY")):
+            assert getattr(keys, ours) is getattr(vla, theirs), ours
+        # datasets on disk depend on these values
+        assert (keys.OBSERVATION, keys.IMAGE_KEY, keys.STATE_KEY, keys.LATENT_KEY) == (
+            "observation", ("observation", "image"), ("observation", "state"), ("observation", "latent"))
+        assert (keys.ACTION_KEY, keys.CHUNK_KEY, keys.ACTION_IS_PAD_KEY, keys.EPISODE_KEY) == (
+            "action", ("vla_action", "chunk"), "action_is_pad", "episode")
+
+    @pytest.mark.parametrize("from_pixels", [True, False])
+    def test_rollouts_pass_the_schema_check(self, from_pixels):
+        from torchrl.data.vla import validate_vla_tensordict
+
+        env = make_env("pick", image_size=32, cameras=("hand",), from_pixels=from_pixels, seed=0)
+        td = env.rollout(3)
+        # RPT has no language instruction; the rest of the schema holds (per-camera images, state, action)
+        assert validate_vla_tensordict(td, require_instruction=False) == []
+        assert validate_vla_tensordict(td["next"], require_instruction=False, require_action=False) == []
+        assert validate_vla_tensordict(td, raise_on_error=False) == [
+            "missing language instruction at key 'language_instruction'"]
+
+
 class TestSeeding:
     def test_same_seed_same_first_frame_and_state(self):
         a = make_env("bin_pick", image_size=48, seed=3).reset()

@@ -120,3 +120,79 @@ def test_collect_encode_finetune_evaluate(tmp_path):
     assert result["episodes"] == 3 and 0 <= result["ci95"][0] <= result["success_rate"] <= result["ci95"][1]
     assert [r["seed"] for r in result["per_episode"]] == [1_000_000, 1_000_001, 1_000_002]
     assert result["encoder"]["sha256"] and (tmp_path / "ev" / "episode_0000.gif").exists()
+
+
+def _encoded_by(path, sha256, spec):
+    """A synthetic encoded dataset whose meta records an encoder file (same latent width for every sha256)."""
+    from conftest import write_synthetic_encoded_dataset
+
+    write_synthetic_encoded_dataset(path)
+    meta = json.loads((path / "meta.json").read_text())
+    meta["encoder"] = {"spec": spec, "name": spec.rsplit("/", 1)[-1], "sha256": sha256, "pool": "mean",
+                       "embed_dim": 16}
+    (path / "meta.json").write_text(json.dumps(meta))
+    return path
+
+
+def test_a_pretrained_run_refuses_latents_of_another_encoder(tmp_path):
+    from rpt_torchrl.data import DatasetError
+
+    ours = _encoded_by(tmp_path / "ours", "a" * 64, "runs/vision/encoder.pt")
+    theirs = _encoded_by(tmp_path / "theirs", "b" * 64, "other/encoder.pt")
+    copy = _encoded_by(tmp_path / "copy", "a" * 64, "elsewhere/encoder.pt")  # the same file, another path
+    pretrain(ours, tmp_path / "pre", model_config=TINY, train_config=train_config(epochs=1), progress=False,
+             stop_after=1)
+    args = dict(init=tmp_path / "pre", trainable="head", episodes=4, train_config=train_config(epochs=1),
+                progress=False, stop_after=1)
+    with pytest.raises(DatasetError) as err:
+        finetune(theirs, tmp_path / "ft", **args)
+    message = str(err.value)
+    assert "\n" not in message
+    assert "runs/vision/encoder.pt (sha256 aaaaaaaaaaaa" in message and "other/encoder.pt (sha256 bbbbbbbbbbbb" in message
+    assert not (tmp_path / "ft").exists()
+    assert finetune(copy, tmp_path / "ft_copy", **args)["step"] == 1
+
+
+class TestPeerMethods:
+    """`finetune(method="act"|"diffusion")`: TorchRL's ACT and diffusion policy on the same windows as RPT."""
+
+    @pytest.mark.parametrize("method", ["act", "diffusion"])
+    def test_peer_learns_resumes_and_reloads(self, synthetic_encoded, tmp_path, method):
+        from rpt_torchrl.peers import ACTConfig, DiffusionConfig
+
+        peer = ACTConfig(hidden_dim=32, nheads=2) if method == "act" else DiffusionConfig(hidden_dim=64, num_steps=20, beta_end=0.5)
+        args = dict(method=method, episodes=8, chunk_size=3, peer_config=peer,
+                    train_config=train_config(epochs=4, lr=2e-3), progress=False)
+        summary = finetune(synthetic_encoded, tmp_path / "a", **args)
+        assert summary["finished"] and summary["method"] == method
+        history = load_checkpoint(tmp_path / "a")["history"]
+        val = history["val"]
+        assert val[-1]["bc_loss"] < val[0]["bc_loss"] and "objective" in val[-1]
+        # Exact resume holds for the peers too.
+        finetune(synthetic_encoded, tmp_path / "b", stop_after=3, **args)
+        finetune(synthetic_encoded, tmp_path / "b", resume=True, **args)
+        assert load_checkpoint(tmp_path / "b")["history"]["train"] == history["train"]
+
+        actor, payload = load_actor(tmp_path / "a")
+        assert payload["method"] == method and type(actor).__name__ == {"act": "ACTChunkActor",
+                                                                         "diffusion": "DiffusionChunkActor"}[method]
+        from rpt_torchrl.train.finetune import actor_inputs
+
+        cameras, context = actor_inputs(payload)
+        assert len(cameras) == 3 and context == 1
+        window = context_windows(load_encoded_td(synthetic_encoded), torch.arange(4), context=1, chunk=3)
+        assert actor(window.select(*actor.in_keys))["vla_action", "chunk"].shape == (4, 3, 8)
+
+    def test_rpt_only_options_are_refused_for_a_peer(self, synthetic_encoded, pretrained, tmp_path):
+        for bad, match in ((dict(init=pretrained), "trains from scratch"), (dict(trainable="head"), "every parameter"),
+                           (dict(mask_past=("action",)), "current step"), (dict(model_config=TINY), "architecture")):
+            with pytest.raises(ValueError, match=match):
+                finetune(synthetic_encoded, tmp_path / "x", method="act", progress=False, **bad)
+        with pytest.raises(ValueError, match="unknown"):
+            finetune(synthetic_encoded, tmp_path / "x", method="bc", progress=False)
+
+
+def load_encoded_td(path):
+    from rpt_torchrl.data.encoded import load_encoded
+
+    return load_encoded(path)[0]

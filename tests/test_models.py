@@ -187,6 +187,18 @@ class TestMaskedSensorimotorModel:
         with pytest.raises(ValueError, match="window_sampler"):
             model(window()[0])
 
+    def test_a_missing_input_is_named(self):
+        model = MaskedSensorimotorModel(RPTConfig(**SMALL))
+        with pytest.raises(KeyError, match="reads \\('observation', 'state'\\), which the input lacks"):
+            model(window().exclude(("observation", "state")))
+
+    def test_in_keys_hold_the_optional_mask(self):
+        model = MaskedSensorimotorModel(RPTConfig(**SMALL)).eval()
+        td = window().set(("rpt", "mask"), model.sample_mask(3, 6))
+        assert ("rpt", "mask") in model.in_keys
+        selected = model(td.select(*model.in_keys))
+        assert torch.equal(selected["rpt", "prediction", "state"], model(td.clone())["rpt", "prediction", "state"])
+
 
 class TestMaskedPredictionLoss:
     def setup_method(self):
@@ -198,29 +210,32 @@ class TestMaskedPredictionLoss:
     def total(self, td):
         return sum(v for k, v in self.loss(td).items() if k.startswith("loss_"))
 
+    def scored(self, td):
+        return sum(v for k, v in self.loss.score(td).items() if k.startswith("loss_"))
+
     def test_ignores_unmasked_predictions(self):
-        before = self.total(self.td.clone())
+        before = self.scored(self.td.clone())
         td = self.td.clone()
         mask = td["rpt", "mask"]
         for m, name in enumerate(self.model.config.modalities):
             pred = td["rpt", "prediction", name]
             noise = torch.where(mask[..., m, None], torch.zeros_like(pred), torch.full_like(pred, float("nan")))
             td["rpt", "prediction", name] = pred + noise  # NaN everywhere unmasked
-        assert torch.equal(self.total(td), before)
+        assert torch.equal(self.scored(td), before)
 
     def test_zero_for_a_perfect_prediction(self):
         td = self.td.clone()
         for name in self.model.config.modalities:
             td["rpt", "prediction", name] = td["rpt", "target", name]
-        out = self.loss(td)
+        out = self.loss.score(td)
         assert float(out["total"]) == 0.0
 
     def test_weights_and_total(self):
         weights = (0.0, 0.0, 0.0, 0.0, 1.0)
         model = MaskedSensorimotorModel(RPTConfig(**SMALL, modality_weights=weights))
         loss = MaskedPredictionLoss(model)
-        out = loss(model(window()))
-        assert float(out["loss_hand"]) == 0.0 and out["loss_action"].item() == pytest.approx(float(out["mse_action"]))
+        out = loss(window())
+        assert out["loss_hand"].item() == 0.0 and out["loss_action"].item() == pytest.approx(float(out["mse_action"]))
         assert float(out["total"]) == pytest.approx(sum(out[f"loss_{m}"].item() for m in model.config.modalities))
 
     def test_gradient_steps_lower_the_loss(self):
@@ -239,5 +254,50 @@ class TestMaskedPredictionLoss:
     def test_set_keys(self):
         model = MaskedSensorimotorModel(RPTConfig(**SMALL), mask_key="m", prediction_key="p", target_key="t")
         loss = MaskedPredictionLoss(model)
-        assert loss.tensor_keys.mask == "m" and loss.tensor_keys.prediction == ("p",)
-        assert "loss_state" in loss(model(window())).keys()
+        assert loss.tensor_keys.mask == "m" and loss.tensor_keys.prediction == "p"
+        assert "loss_state" in loss(window()).keys()
+        assert "loss_state" in loss.score(model(window())).keys()
+
+    def test_set_keys_reach_the_model(self):
+        loss = MaskedPredictionLoss(MaskedSensorimotorModel(RPTConfig(**SMALL)))
+        loss.set_keys(state="proprio", mask="m", prediction=("out", "pred"))
+        assert loss.model.in_keys == [("observation", "latent"), "proprio", "action", "m"] == loss.in_keys
+        assert ("out", "pred", "state") in loss.model.out_keys
+        td = window().rename_key_(("observation", "state"), "proprio")
+        mask = torch.zeros(3, 6, 5, dtype=torch.bool)
+        mask[:, :, 3] = True  # only states are masked: only their term can be non-zero
+        out = loss(td.set("m", mask))
+        assert out["loss_state"].item() > 0 and out["loss_action"].item() == 0.0
+        with pytest.raises(KeyError, match="proprio"):
+            loss(window())  # the model no longer reads ("observation", "state")
+
+    def test_leaves_its_input_unchanged(self):
+        td = window().exclude("rpt")
+        before = td.clone()
+        self.loss(td)
+        assert set(td.keys(True, True)) == set(before.keys(True, True))
+        assert (td == before).all()
+        given = td.set(("rpt", "mask"), self.model.sample_mask(3, 6))
+        before = given.clone()
+        self.loss(given)
+        assert set(given.keys(True, True)) == set(before.keys(True, True)) and (given == before).all()
+
+    def test_twice_on_one_batch_then_backward(self):
+        td = window().exclude("rpt").set(("rpt", "mask"), self.model.sample_mask(3, 6))
+        first = self.total(td)
+        first.backward()
+        second = self.total(td)  # runs the model again: nothing of the first call's graph is reused
+        second.backward()
+        assert torch.equal(first.detach(), second.detach())  # the same mask, the same weights
+
+    def test_validation_scores_given_predictions(self):
+        from rpt_torchrl.train.pretrain import masked_validation
+
+        windows = window(batch=5).exclude("rpt")
+        figures = masked_validation(self.loss.eval(), windows, batch_size=2)
+        assert set(figures) >= {"masked_loss", "mean_baseline", "mse_state"}
+        assert set(windows.keys(True, True)) == {("observation", "latent"), ("observation", "state"), "action"}
+
+    def test_refuses_a_bare_network(self):
+        with pytest.raises(TypeError, match="MaskedSensorimotorModel\\(net\\)"):
+            MaskedPredictionLoss(SensorimotorTransformer(RPTConfig(**SMALL)))

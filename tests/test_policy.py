@@ -1,11 +1,22 @@
 """The action-chunk actor, freezing, the context transform, execution wrappers and the oracle."""
 
+import functools
+
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import check_env_specs
 
-from rpt_torchrl.models import ActionChunkActor, RPTConfig, SensorimotorTransformer, set_trainable
+from rpt_torchrl.keys import ACTION_KEY, EPISODE_KEY, LATENT_KEY, STATE_KEY
+from rpt_torchrl.models import (
+    ActionChunkActor,
+    MaskedSensorimotorModel,
+    RPTConfig,
+    SensorimotorFeatures,
+    SensorimotorTransformer,
+    set_trainable,
+)
 from rpt_torchrl.policy import (
     ExpertChunkOracle,
     SensorimotorContext,
@@ -18,6 +29,11 @@ from rpt_torchrl.policy import (
 from rpt_torchrl.train.finetune import bc_loss
 
 CFG = RPTConfig(latent_dim=12, hidden_dim=16, num_heads=2, num_blocks=3, context_length=5)
+
+
+CONTEXT_MODULES = [pytest.param(functools.partial(ActionChunkActor, chunk_size=4), id="ActionChunkActor"),
+                   pytest.param(SensorimotorFeatures, id="SensorimotorFeatures")]
+"""The two modules that read a context window."""
 
 
 def context(batch=3, seed=0, steps=5):
@@ -104,6 +120,42 @@ class TestActionChunkActor:
         with pytest.raises(ValueError, match="trainable"):
             set_trainable(SensorimotorTransformer(CFG), 7)
 
+    @pytest.mark.parametrize("make", CONTEXT_MODULES)
+    def test_valid_is_an_input(self, make):
+        module = make(SensorimotorTransformer(CFG)).eval()
+        assert module.in_keys[-1] == ("context", "valid")
+        td = context()
+        td["context", "valid"][:, :2] = False
+        td["context", "state"][:, :2] = 1e3  # padding that must not be attended to
+        out = module.out_keys[0]
+        assert torch.equal(module(td.select(*module.in_keys))[out], module(td.clone())[out])
+        no_padding = make(module.net, valid_key=None)
+        no_padding.load_state_dict(module.state_dict())
+        assert ("context", "valid") not in no_padding.in_keys
+        all_valid = context()  # valid_key=None: every step is attended to, as with an all-True mask
+        assert torch.allclose(no_padding.eval()(all_valid.exclude(("context", "valid")))[out],
+                              module(all_valid)[out], atol=1e-6)
+
+    @pytest.mark.parametrize("make", CONTEXT_MODULES)
+    def test_a_missing_input_is_named(self, make):
+        module = make(SensorimotorTransformer(CFG))
+        with pytest.raises(KeyError, match="reads \\('context', 'state'\\), which the input lacks"):
+            module(context().exclude(("context", "state")))
+        with pytest.raises(KeyError, match="valid_key=None"):
+            module(context().exclude(("context", "valid")))
+
+    @pytest.mark.parametrize("make", CONTEXT_MODULES)
+    def test_the_masked_model_gives_its_network(self, make):
+        model = MaskedSensorimotorModel(CFG)
+        torch.manual_seed(0)
+        module = make(model)
+        assert module.net is model.net
+        torch.manual_seed(0)
+        out = module.out_keys[0]
+        assert torch.equal(make(model.net).eval()(context())[out], module.eval()(context())[out])
+        with pytest.raises(TypeError, match="SensorimotorTransformer, a MaskedSensorimotorModel or an RPTConfig"):
+            make(torch.nn.Linear(2, 2))
+
 
 class TestSensorimotorContext:
     def make(self, **kwargs):
@@ -137,6 +189,38 @@ class TestSensorimotorContext:
         env.rollout(5)
         td = env.reset()
         assert td["context", "valid"].tolist() == [False, False, False, True]
+
+    @pytest.mark.parametrize("where", ["in each env", "on the batched env"])
+    def test_online_context_equals_the_offline_windows(self, where):
+        """The env's windows over a rollout with resets (episodes of 5 and 7 steps) are
+        ``context_windows`` of the same steps: what fine-tuning trains on is what the actor sees."""
+        from torchrl.envs import Compose, SerialEnv, TransformedEnv, UnaryTransform
+
+        from rpt_torchrl.envs import make_env
+        from rpt_torchrl.train.windows import context_windows
+
+        def fake_latents():  # stand-in camera latents [3, 6] that change every step, without rendering
+            return UnaryTransform(in_keys=[STATE_KEY], out_keys=[LATENT_KEY],
+                                  fn=lambda s: torch.stack([s, 2 * s, -s], -2)[..., :6])
+
+        def worker(seed, steps):
+            env = make_env("pick", from_pixels=False, seed=seed, max_steps=steps)
+            return env.append_transform(Compose(fake_latents(), SensorimotorContext(4))) if where == "in each env" else env
+
+        env = SerialEnv(2, [functools.partial(worker, 0, 5), functools.partial(worker, 1, 7)])
+        if where == "on the batched env":
+            env = TransformedEnv(env, Compose(fake_latents(), SensorimotorContext(4)))
+        td = env.rollout(16, break_when_any_done=False)
+        starts = td["is_init"].squeeze(-1)
+        assert starts[0].nonzero().flatten().tolist() == [0, 5, 10, 15]
+        assert starts[1].nonzero().flatten().tolist() == [0, 7, 14]
+        for b in range(2):
+            steps = td[b]
+            data = TensorDict({LATENT_KEY: steps[LATENT_KEY], STATE_KEY: steps[STATE_KEY], ACTION_KEY: steps["action"],
+                               EPISODE_KEY: starts[b].long().cumsum(0)}, [16])
+            offline = context_windows(data, torch.arange(16), context=4, chunk=1)
+            for key in ("latent", "state", "action", "valid"):
+                assert torch.equal(steps["context", key], offline["context", key]), (b, key)
 
     def test_not_a_replay_buffer_transform(self):
         with pytest.raises(NotImplementedError, match="context_windows"):
@@ -187,21 +271,151 @@ class TestExecution:
                 return td.set(("vla_action", "chunk"), next(chunks))
 
         wrapper = TemporalEnsembleWrapper(Fixed(), decay=0.0)
-        assert wrapper(TensorDict({"is_init": torch.ones(1, 1, dtype=torch.bool)}, [1]))["action"][0, 0] == 0.0
+        td = wrapper(TensorDict({"is_init": torch.ones(1, 1, dtype=torch.bool)}, [1]))
+        assert td["action"][0, 0] == 0.0
         # next step: the old chunk's entry 1 (= 1) and the new chunk's entry 0 (= 10), averaged uniformly
-        assert wrapper(TensorDict({"is_init": torch.zeros(1, 1, dtype=torch.bool)}, [1]))["action"][0, 0] == 5.5
+        assert wrapper(td.set("is_init", torch.zeros(1, 1, dtype=torch.bool)))["action"][0, 0] == 5.5
 
 
-@pytest.mark.parametrize("replan", [16, 1])
-def test_expert_oracle_reaches_the_expert_success_rate(replan):
-    """The execution path (context transform, batched env, MultiStepActorWrapper, the evaluation
-    loop) executes chunks faithfully: expert chunks succeed as the expert does (100% on pick)."""
+class Scripted(TensorDictModuleBase):
+    """Writes the chunks it is given, one ``[N, H, A]`` per call."""
+
+    in_keys, out_keys = [], [("vla_action", "chunk")]
+
+    def __init__(self, chunks):
+        super().__init__()
+        self.chunks = iter(chunks)
+
+    def forward(self, td):
+        return td.set(("vla_action", "chunk"), next(self.chunks))
+
+
+def old_ensemble(chunks, inits, decay):
+    """The wrapper as it was (history on the module), for a fixed batch: the reference it must match exactly."""
+    history, history_valid, actions = None, None, []
+    for chunk, is_init in zip(chunks, inits):
+        n, horizon, _ = chunk.shape
+        if history is None:
+            history = chunk.new_zeros(n, horizon, horizon, chunk.shape[-1])
+            history_valid = torch.zeros(n, horizon, dtype=torch.bool)
+        history = torch.cat([chunk[:, None], history[:, :-1]], 1)
+        valid = torch.cat([torch.ones(n, 1, dtype=torch.bool), history_valid[:, :-1]], 1)
+        valid[is_init.reshape(n), 1:] = False
+        history_valid = valid
+        ages = torch.arange(horizon)
+        actions.append((ensemble_weights(valid, decay)[..., None] * history[:, ages, ages]).sum(1))
+    return actions
+
+
+def ensemble_by_definition(chunks, inits, decay):
+    """Action t of env b: the mean of the chunks of its episode predicted at t-j (their entry j), weights e^(decay j)."""
+    horizon = chunks[0].shape[1]
+    actions, start = [], [0] * chunks[0].shape[0]
+    for t, is_init in enumerate(inits):
+        rows = []
+        for b in range(len(start)):
+            start[b] = t if is_init[b] else start[b]
+            ages = range(min(horizon, t - start[b] + 1))
+            weights = torch.tensor([decay * j for j in ages]).exp()
+            rows.append(sum(w * chunks[t - j][b, j] for w, j in zip(weights / weights.sum(), ages)))
+        actions.append(torch.stack(rows))
+    return actions
+
+
+def run_ensemble(wrapper, inits):
+    """Steps the wrapper as an env loop does: what it wrote (but the action) goes on to the next step."""
+    td, actions = TensorDict({}, [inits[0].shape[0]]), []
+    for is_init in inits:
+        td = wrapper(td.set("is_init", is_init))
+        actions.append(td["action"])
+        td = td.exclude("action")
+    return actions, td
+
+
+class TestTemporalEnsemble:
+    def sequence(self, steps=40, batch=3, horizon=5, seed=0):
+        g = torch.Generator().manual_seed(seed)
+        chunks = [torch.randn(batch, horizon, 8, generator=g) for _ in range(steps)]
+        inits = [torch.rand(batch, 1, generator=g) < 0.15 for _ in range(steps)]
+        inits[0][:] = True
+        inits[7][0], inits[7][1] = True, False  # a partial reset at least
+        return chunks, inits
+
+    @pytest.mark.parametrize("decay", [0.0, 0.01, 0.3])
+    def test_actions_are_those_of_the_old_wrapper_and_of_the_definition(self, decay):
+        chunks, inits = self.sequence()
+        actions, _ = run_ensemble(TemporalEnsembleWrapper(Scripted(chunks), decay=decay), inits)
+        for new, old, defined in zip(actions, old_ensemble(chunks, inits, decay), ensemble_by_definition(chunks, inits, decay)):
+            assert torch.equal(new, old)
+            assert torch.allclose(new, defined, atol=1e-6)
+
+    def test_the_history_travels_in_the_tensordict(self):
+        chunks, inits = self.sequence()
+        other_chunks, other_inits = self.sequence(batch=2, seed=1)
+        wrapper = TemporalEnsembleWrapper(Scripted([c for pair in zip(chunks, other_chunks) for c in pair]))
+        assert not list(wrapper.buffers())  # nothing is kept on the module
+        # one wrapper steps two envs of different batch sizes in turn, as if each had its own
+        a, b = TensorDict({}, [3]), TensorDict({}, [2])
+        expected_a, expected_b = old_ensemble(chunks, inits, 0.01), old_ensemble(other_chunks, other_inits, 0.01)
+        for t in range(len(chunks)):
+            a = wrapper(a.set("is_init", inits[t]))
+            b = wrapper(b.set("is_init", other_inits[t]))
+            assert torch.equal(a["action"], expected_a[t]) and torch.equal(b["action"], expected_b[t])
+        assert a["ensemble", "chunks"].shape == (3, 5, 5, 8) and a["ensemble", "valid"].shape == (3, 5)
+        assert {("ensemble", "chunks"), ("ensemble", "valid"), "is_init"} <= set(wrapper.in_keys)
+        assert {("ensemble", "chunks"), ("ensemble", "valid"), "action"} <= set(wrapper.out_keys)
+
+    def test_a_missing_is_init_is_an_error(self):
+        wrapper = TemporalEnsembleWrapper(Scripted([torch.zeros(2, 4, 8)]))
+        with pytest.raises(KeyError, match="reads 'is_init'.*InitTracker"):
+            wrapper(TensorDict({}, [2]))
+
+    def test_a_lost_history_is_an_error(self):
+        wrapper = TemporalEnsembleWrapper(Scripted([torch.zeros(2, 4, 8)] * 2))
+        td = wrapper(TensorDict({"is_init": torch.ones(2, 1, dtype=torch.bool)}, [2]))
+        with pytest.raises(KeyError, match="reads \\('ensemble', 'chunks'\\).*carry"):
+            wrapper(td.exclude("ensemble").set("is_init", torch.tensor([[True], [False]])))
+
+    def test_another_chunk_size_is_an_error(self):
+        wrapper = TemporalEnsembleWrapper(Scripted([torch.zeros(2, 4, 8), torch.zeros(2, 3, 8)]))
+        td = wrapper(TensorDict({"is_init": torch.ones(2, 1, dtype=torch.bool)}, [2]))
+        with pytest.raises(ValueError, match="holds chunks \\(4, 8\\), the actor wrote \\(3, 8\\)"):
+            wrapper(td.set("is_init", torch.zeros(2, 1, dtype=torch.bool)))
+
+    def test_runs_in_env_rollout_with_partial_resets(self):
+        """``env.rollout`` carries the history (``step_mdp`` keeps the policy's outputs): same as the reference."""
+        from torchrl.envs import SerialEnv
+
+        from rpt_torchrl.envs import make_env
+
+        env = SerialEnv(2, [functools.partial(make_env, "pick", from_pixels=False, seed=s, max_steps=n) for s, n in ((0, 4), (1, 6))])
+        g = torch.Generator().manual_seed(0)
+        chunks = [torch.rand(2, 3, 8, generator=g) * 0.1 for _ in range(12)]
+        td = env.rollout(12, TemporalEnsembleWrapper(Scripted(chunks), decay=0.1), break_when_any_done=False)
+        inits = list(td["is_init"].unbind(1))
+        assert any(bool(i.any() and not i.all()) for i in inits)  # partial resets happened
+        for t, old in enumerate(old_ensemble(chunks, inits, 0.1)):
+            assert torch.equal(td["action"][:, t], old)
+
+
+@pytest.mark.parametrize("executor", ["replan 16", "replan 1", "temporal ensemble"])
+def test_expert_oracle_reaches_the_expert_success_rate(executor):
+    """The execution path (context transform, batched env, MultiStepActorWrapper or TemporalEnsembleWrapper,
+    the evaluation loop) executes chunks faithfully: expert chunks succeed as the expert does (100% on pick),
+    with episodes ending at different steps in the two envs (partial resets)."""
     from rpt_torchrl.evaluate import run_episodes
 
     env = batched_policy_env("pick", num_envs=2, episodes=4, seed=1_000_000, parallel=False, encoder=None,
                              context_length=4)
-    policy = make_policy(ExpertChunkOracle("pick", chunk_size=16, advance=replan), chunk_size=16,
-                         replan_interval=replan)
+    if executor == "temporal ensemble":
+        policy = make_policy(ExpertChunkOracle("pick", chunk_size=16, advance=1), chunk_size=16, temporal_ensemble=0.01)
+    else:
+        replan = int(executor.split()[-1])
+        policy = make_policy(ExpertChunkOracle("pick", chunk_size=16, advance=replan), chunk_size=16,
+                             replan_interval=replan)
+    seen = []
+    policy.register_forward_pre_hook(lambda module, args: seen.append(args[0]["is_init"].reshape(-1).clone()))
     records, _ = run_episodes(env, policy, episodes=4, cameras=())
     assert [r["episode"] for r in records] == [0, 1, 2, 3]
     assert all(r["success"] for r in records), records
+    assert any(bool(s.any() and not s.all()) for s in seen)  # one env started an episode while the other went on

@@ -13,7 +13,8 @@ from rpt_torchrl.data import DatasetError
 from rpt_torchrl.models import RPTConfig
 from rpt_torchrl.objectives import MaskedPredictionLoss
 from rpt_torchrl.train import CheckpointError, TrainConfig, load_checkpoint, load_pretrained, pretrain
-from rpt_torchrl.train.pretrain import build_model, input_statistics, load_encoded
+from rpt_torchrl.data.encoded import input_statistics, load_encoded
+from rpt_torchrl.train.pretrain import build_model
 
 TINY = RPTConfig(hidden_dim=32, num_heads=2, num_blocks=1, context_length=6)
 
@@ -192,3 +193,131 @@ def test_torchrun_two_processes(synthetic_encoded, tmp_path):
     payload = load_checkpoint(tmp_path / "run")
     assert len(payload["rng"]) == 2 and payload["identity"]["world_size"] == 2
     assert payload["step"] == payload["total_steps"]
+
+
+# -- checkpoints: every device's random state, old checkpoints, one error class --------------------
+
+def _fake_cuda(monkeypatch, states, restored):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: len(states))
+    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: [s.clone() for s in states])
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", lambda new: restored.extend(new))
+
+
+def test_checkpoints_hold_and_restore_the_cuda_generators(synthetic_encoded, tmp_path, monkeypatch):
+    from rpt_torchrl.train.distributed import DistInfo
+
+    # masks are drawn on the model's device: on a GPU an exact resume needs its generator too
+    states, restored = [torch.arange(16, dtype=torch.uint8), torch.arange(16, 32, dtype=torch.uint8)], []
+    _fake_cuda(monkeypatch, states, restored)
+    args = dict(model_config=TINY, train_config=tiny_train(epochs=1), progress=False, dist_info=DistInfo())
+    pretrain(synthetic_encoded, tmp_path / "run", stop_after=2, **args)
+    saved = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=True)["rng"][0]
+    assert [torch.equal(a, b) for a, b in zip(saved["torch_cuda"], states)] == [True, True]
+    pretrain(synthetic_encoded, tmp_path / "run", resume=True, **args)
+    assert len(restored) == 2 and all(torch.equal(a, b) for a, b in zip(restored, states))
+
+
+def test_cuda_generators_on_a_machine_without_cuda_are_refused(monkeypatch):
+    from rpt_torchrl.train.checkpoint import rng_state, set_rng_state
+
+    _fake_cuda(monkeypatch, [torch.zeros(16, dtype=torch.uint8)], [])
+    state = rng_state()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(CheckpointError, match=r"random state of 1 CUDA device\(s\), this machine has 0"):
+        set_rng_state(state)
+
+
+def test_checkpoints_from_before_device_generators_still_resume():
+    import random
+
+    import numpy as np
+
+    from rpt_torchrl.train.checkpoint import set_rng_state
+
+    # the layout rpt_torchrl wrote before GlobalRNGState: "torch" for the CPU generator, lists for tuples
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, py_gauss = random.getstate()
+    old = {"python": [version, list(internal), py_gauss], "torch": torch.get_rng_state(),
+           "numpy": [name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)]}
+    torch.manual_seed(123)
+    set_rng_state(old)
+    assert torch.equal(torch.rand(3), expected)
+
+
+def test_one_checkpoint_error_class():
+    import pathlib
+
+    import rpt_torchrl
+    from rpt_torchrl import errors, vision
+
+    assert CheckpointError is errors.CheckpointError is vision.CheckpointError
+    root = pathlib.Path(rpt_torchrl.__file__).parent
+    defining = [p.relative_to(root).as_posix() for p in root.rglob("*.py") if "class CheckpointError" in p.read_text()]
+    assert defining == ["errors.py"]
+
+
+# -- one optimizer recipe and one loop ----------------------------------------------------------------
+
+def test_one_param_group_rule_for_rpt_and_mae():
+    from rpt_torchrl.train.optim import param_groups
+    from rpt_torchrl.vision import MAE, ViTEncoder
+
+    def names(module, groups):
+        ids = {id(p): n for n, p in module.named_parameters()}
+        return [sorted(ids[id(p)] for p in g["params"]) for g in groups]
+
+    rpt = build_model(TINY.replace(latent_dim=16)).net
+    decay, no_decay = names(rpt, param_groups(rpt.named_parameters(), 0.01))
+    assert "tokenizer.encoders.hand.weight" in decay
+    assert {"tokenizer.mask_token", "tokenizer.pos_embed"} <= set(no_decay)
+    mae = MAE(ViTEncoder(embed_dim=32, depth=1, num_heads=2, image_size=32, patch_size=8), decoder_dim=16,
+              decoder_depth=1, decoder_heads=2)
+    decay, no_decay = names(mae, param_groups(mae.named_parameters(), 0.05))
+    assert {"mask_token", "encoder.cls_token"} <= set(no_decay) and "encoder.patch_embed.proj.weight" in decay
+    assert "encoder.pos_embed" not in decay + no_decay  # fixed sin-cos: not trained
+
+
+def test_train_config_records_new_fields_only_when_set():
+    old_fields = {"epochs", "batch_size", "lr", "weight_decay", "warmup_epochs", "grad_clip", "val_fraction",
+                  "val_every", "seed", "bf16", "logger", "log_every"}
+    assert set(TrainConfig().to_dict()) == old_fields  # runs recorded before betas/schedule keep their identity
+    assert TrainConfig(betas=(0.9, 0.95)).to_dict()["betas"] == (0.9, 0.95)
+    with pytest.raises(ValueError, match="schedule='step' is unknown"):
+        TrainConfig(schedule="step")
+
+
+def test_two_updates_resume_exactly(tmp_path):
+    from rpt_torchrl.train import Trainer, Update
+
+    def run(out, stop_after=None, resume=False):
+        torch.manual_seed(0)
+        a, b = torch.nn.Linear(3, 1), torch.nn.Linear(3, 1)
+        x = torch.randn(64, 3)
+        steps = []
+
+        def loss(batch):
+            return {"loss_a": (a(batch) - 1).pow(2).mean(), "loss_b": (b(batch) + a(batch).detach()).pow(2).mean()}
+
+        trainer = Trainer(
+            kind="demo", loss_module=loss, sample=lambda: x[torch.randint(64, (8,))], steps_per_epoch=5,
+            config=TrainConfig(epochs=2, warmup_epochs=0.5, logger="none"), out=out, identity={"demo": 1},
+            updates=[Update(a.named_parameters(), loss_keys=["loss_a"], name="a"),
+                     Update(b.named_parameters(), loss_keys=["loss_b"], every=3, name="b", after=lambda: steps.append(1))],
+            model_state=lambda: {"a": a.state_dict(), "b": b.state_dict()},
+            load_model_state=lambda s: (a.load_state_dict(s["a"]), b.load_state_dict(s["b"])), progress=False)
+        trainer.restore(resume)
+        trainer.run(stop_after=stop_after)
+        return trainer.history, len(steps), b.weight.detach().clone()
+
+    full, b_steps, weight = run(tmp_path / "full")
+    assert b_steps == 4  # steps 0, 3, 6, 9
+    run(tmp_path / "cut", stop_after=4)
+    resumed, _, resumed_weight = run(tmp_path / "cut", resume=True)
+    assert resumed == full and torch.equal(resumed_weight, weight)
+    payload = load_checkpoint(tmp_path / "cut")
+    assert set(payload["optimizer"]) == {"a", "b"}

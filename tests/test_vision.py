@@ -56,7 +56,7 @@ def pixels_td(*batch, size=32, seed=0):
 @pytest.fixture(scope="module")
 def pick_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("vision") / "pick"
-    collect(CollectConfig("pick", 2, image_size=32, shard_episodes=2), out, progress=False)
+    collect(CollectConfig("pick", 2, image_size=32), out, progress=False)
     return out
 
 
@@ -332,6 +332,35 @@ class TestMAE:
         assert identity["source"]["steps_done"] == 4 and "final_loss" in identity["source"]
         assert identity["source"]["config"]["norm_pix_loss"] is False and identity["source"]["config"]["mask_ratio"] == 0.5
 
+    def test_pretrain_runs_on_the_shared_loop_and_resumes_exactly(self, pick_dataset, tmp_path, monkeypatch):
+        import rpt_torchrl.train.optim as optim
+        import rpt_torchrl.vision.mae as mae
+
+        schedule, figures = [], []
+        warmup_cosine, save_figure = optim.warmup_cosine, mae.save_figure_atomic
+        monkeypatch.setattr(optim, "warmup_cosine", lambda s, **kw: (schedule.append(s), warmup_cosine(s, **kw))[1])
+        monkeypatch.setattr(mae, "save_figure_atomic", lambda fig, path: (figures.append(path), save_figure(fig, path))[1])
+        config = MAEConfig(arch="vit_tiny", depth=1, image_size=32, patch_size=8, steps=6, batch_size=4,
+                           warmup_steps=2, decoder_dim=32, decoder_depth=1, save_every=2)
+        full = pretrain_mae([pick_dataset], tmp_path / "a.pt", config, progress=False, run_dir=tmp_path / "run_a")
+        assert sorted(set(schedule)) == list(range(7))  # the loop's one learning-rate schedule, at every step
+        assert figures == [tmp_path / "a.loss.png"]  # the curve through the atomic writer
+        cut = pretrain_mae([pick_dataset], tmp_path / "b.pt", config, progress=False, run_dir=tmp_path / "run_b",
+                           stop_after=3)
+        assert not cut["finished"] and len(cut["losses"]) == 3
+        torch.manual_seed(123)  # the checkpoint restores every random state, the frame/mask generator too
+        resumed = pretrain_mae([pick_dataset], tmp_path / "b.pt", config, progress=False, run_dir=tmp_path / "run_b",
+                               resume=True)
+        assert resumed["finished"] and resumed["losses"] == full["losses"]
+        a, b = (torch.load(tmp_path / f"{n}.pt", weights_only=True)["model"] for n in "ab")
+        assert all(torch.equal(a[k], b[k]) for k in a)
+        with pytest.raises(ValueError, match="--resume"):
+            pretrain_mae([pick_dataset], tmp_path / "b.pt", config, progress=False, run_dir=tmp_path / "run_b")
+
+    def test_warmup_longer_than_the_run_is_refused(self):
+        with pytest.raises(ValueError, match=r"warmup_steps=50 must be in \[0, steps=20\]"):
+            MAEConfig(steps=20, warmup_steps=50)
+
 
 class TestLatentVisionTransform:
     def test_no_env_any_batch_dims_matches_manual(self):
@@ -368,8 +397,31 @@ class TestLatentVisionTransform:
 
     def test_missing_camera(self):
         td = TensorDict({"observation": {"image": {"hand": frames(1)["hand"]}}}, [1])
-        with pytest.raises(KeyError, match="camera entries"):
+        with pytest.raises(KeyError, match=r"camera entries \[.*left.*right.*\] are missing .*hand.*pass in_keys"):
             LatentVisionTransform(tiny_encoder())(td)
+        from rpt_torchrl.envs import make_env
+
+        env = make_env("pick", cameras=("hand",), image_size=32, seed=0)
+        with pytest.raises(ValueError, match=r"the env has no observation \[\('observation', 'image', 'left'\)\]"):
+            env.append_transform(LatentVisionTransform(tiny_encoder(), in_keys=[image_key("hand"), image_key("left")]))
+            env.observation_spec  # noqa: B018  -- specs are computed when first read
+
+    def test_cameras_are_stacked_by_torchrl_stack(self):
+        """TorchRL's ``Stack`` (not a hand-written stacker) builds ``[*, n_cams, H, W, 3]``; latents are unchanged."""
+        from torchrl.envs.transforms import Stack
+        from torchrl.envs.utils import check_env_specs
+
+        from rpt_torchrl.envs import make_env
+
+        t = LatentVisionTransform(tiny_encoder(), in_keys=_KEYS)
+        stack = t.transforms[0]
+        assert type(stack) is Stack and stack.in_keys == _KEYS and stack.out_keys == [LATENT_KEY] and stack.dim == -4
+        env = make_env("pick", cameras=("hand", "left"), image_size=32, seed=0).append_transform(t)
+        check_env_specs(env)
+        td = env.rollout(2)
+        with torch.no_grad():
+            for i, key in enumerate(_KEYS):  # token i is camera i's frame through the encoder
+                torch.testing.assert_close(td[LATENT_KEY][:, i], tiny_encoder()(normalize_frames(td[key])))
 
     def test_env(self):
         from torchrl.envs.utils import check_env_specs
@@ -521,6 +573,17 @@ class TestEncode:
         (tmp_path / "half").mkdir()
         with pytest.raises(DatasetError, match="not a finished dataset"):
             encode_dataset(pick_dataset, tmp_path / "half", str(other), progress=False)
+
+    def test_interrupted_encoding_leaves_nothing(self, pick_dataset, encoder_file, tmp_path, monkeypatch):
+        import rpt_torchrl.vision.encode as encode
+
+        def ctrl_c(*args, **kwargs):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(encode, "write_json_atomic", ctrl_c)  # the last write before the rename
+        with pytest.raises(KeyboardInterrupt):
+            encode_dataset(pick_dataset, tmp_path / "enc", str(encoder_file), progress=False)
+        assert list(tmp_path.iterdir()) == []  # neither the destination nor a temporary folder
 
     def test_keep_images_and_mvp_spec(self, pick_dataset, tmp_path):
         torch.manual_seed(0)

@@ -1,10 +1,11 @@
 """Collecting scripted demonstrations into a dataset directory, resumably.
 
 Episode ``i`` is seeded with ``seed + i`` (:class:`EpisodeSeeder`) and the expert's noise
-with ``(seed, i)``, so an episode is a function of its id alone. Finished episodes are
-written in shards (a temporary folder, then a rename) while collecting; a killed run loses
-only the episodes in flight, and rerunning the same command runs only the ids it lacks.
-At the end the shards are consolidated into one memmap and ``meta.json`` is written last.
+with ``(seed, i)``, so an episode is a function of its id alone. Every finished episode is
+written to ``partial/`` as its own shard (a folder renamed into place) the moment it
+completes: Ctrl-C or a killed run loses only the episodes in flight, and rerunning the same
+command runs only the ids it lacks. At the end the shards are consolidated into one memmap
+and ``meta.json`` is written last.
 """
 
 from __future__ import annotations
@@ -16,22 +17,19 @@ import logging
 import os
 import pathlib
 import shutil
+import sys
 import time
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from rpt_torchrl.atomic import atomic_directory, write_json_atomic
 from rpt_torchrl.data.episodes import EpisodeSeeder
-from rpt_torchrl.data.format import (
-    FORMAT_VERSION,
-    META_FILE,
-    DatasetError,
-    read_meta,
-    statistics,
-    write_json_atomic,
-)
+from rpt_torchrl.data.format import FORMAT_VERSION, META_FILE, read_meta, statistics
+from rpt_torchrl.errors import DatasetError
 from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, ScriptedExpert
+from rpt_torchrl.identity import check_identity
 from rpt_torchrl.keys import ACTION_KEY, CAMERAS, CONTROL_HZ, EPISODE_KEY, STATE_KEY
 
 logger = logging.getLogger(__name__)
@@ -55,7 +53,6 @@ class CollectConfig:
         from_pixels: record images (``False``: state-only datasets, much faster).
         noise: the expert's diversity noise.
         end_after_success: steps an episode continues once solved (then ``terminated``).
-        shard_episodes: finished episodes per on-disk shard while collecting.
     """
 
     task: str
@@ -68,7 +65,6 @@ class CollectConfig:
     from_pixels: bool = True
     noise: ExpertNoise = dataclasses.field(default_factory=lambda: DEFAULT_NOISE)
     end_after_success: int = 5
-    shard_episodes: int = 8
 
     def __post_init__(self) -> None:
         from rpt_torchrl.envs.make import _validate
@@ -77,7 +73,7 @@ class CollectConfig:
             self.cameras = tuple(c for c in self.cameras.split(",") if c)
         self.cameras = tuple(self.cameras) if self.from_pixels else ()
         _validate(self.task, self.cameras, self.image_size, self.from_pixels, None)
-        for name in ("episodes", "workers", "end_after_success", "shard_episodes"):
+        for name in ("episodes", "workers", "end_after_success"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int; got {value!r}.")
@@ -140,54 +136,132 @@ class _Progress:
         self.bar.close()
 
 
-def _read_partial(partial: pathlib.Path) -> tuple[list[dict], list[pathlib.Path]]:
-    """Attempt records and data folders of the shards a previous run finished."""
+class CollectionInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :func:`collect`; the finished episodes are on disk and ``str(err)`` says so.
+
+    A ``KeyboardInterrupt``, so code that stops on Ctrl-C still stops; ``rpt-torchrl collect``
+    prints the message as its last line and exits with 130.
+
+    Attributes:
+        kept: episodes stored in ``out`` (consolidated or in ``partial/`` shards).
+        wanted: the episodes asked for.
+        out: the dataset directory.
+    """
+
+    def __init__(self, *, kept: int, wanted: int, out: pathlib.Path) -> None:
+        super().__init__(f"interrupted: {kept} of {wanted} episodes kept in {out}; rerun the same command to finish")
+        self.kept, self.wanted, self.out = kept, wanted, out
+
+
+def _shard_number(shard: pathlib.Path) -> int:
+    return int(shard.name.split("-", 1)[1])
+
+
+def _read_partial(partial: pathlib.Path, known: set[int]) -> tuple[list[dict], list[pathlib.Path]]:
+    """Attempt records and data folders of the shards a previous run finished, in write order.
+
+    Shards whose episodes ``known`` already holds (``meta.json`` was written, then the run
+    was killed before ``partial/`` was removed) are dropped rather than stored twice.
+    """
     attempts, shards = [], []
     if not partial.exists():
         return attempts, shards
-    for shard in sorted(partial.glob("shard-*")):
+    for shard in sorted(partial.glob("shard-*"), key=lambda p: (len(p.name), p.name)):
         if shard.name.endswith(".tmp"):
-            shutil.rmtree(shard)  # a shard being written when the run was killed
+            shutil.rmtree(shard)  # left by a run of an older version killed while writing it
             continue
-        attempts.extend(json.loads((shard / "attempts.json").read_text()))
+        records = json.loads((shard / "attempts.json").read_text())
+        if any(r["episode"] in known for r in records):
+            shutil.rmtree(shard)
+            continue
+        attempts.extend(records)
         if (shard / "data" / "meta.json").exists():
             shards.append(shard / "data")
     return attempts, shards
 
 
-def _write_shard(partial: pathlib.Path, index: int, episodes: list[TensorDictBase], attempts: list[dict]) -> None:
-    final = partial / f"shard-{index:06d}"
-    tmp = partial / f"shard-{index:06d}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    if episodes:
-        torch.cat(episodes, 0).memmap(tmp / "data")
-    (tmp / "attempts.json").write_text(json.dumps(attempts))
-    os.replace(tmp, final)
+def _next_shard(partial: pathlib.Path) -> int:
+    return 1 + max((_shard_number(p) for p in partial.glob("shard-*") if not p.name.endswith(".tmp")), default=-1)
+
+
+def _write_shard(partial: pathlib.Path, index: int, episode: TensorDictBase | None, record: dict) -> None:
+    """One attempt, whole or not at all: ``attempts.json`` and, if stored, its steps as a memmap."""
+    with atomic_directory(partial / f"shard-{index:06d}", replace=True) as tmp:
+        if episode is not None:
+            episode.memmap(tmp / "data")
+        (tmp / "attempts.json").write_text(json.dumps([record]))
 
 
 def _check_same(config: CollectConfig, recorded: dict, where: pathlib.Path) -> None:
     mine = config.identity()
-    for key, value in mine.items():
-        if json.loads(json.dumps(recorded.get(key))) != json.loads(json.dumps(value)):
-            raise DatasetError(
-                f"{where} was collected with {key}={recorded.get(key)!r}, this command asks for "
-                f"{key}={value!r}: use another --out directory, or the original {key}."
-            )
+    check_identity(recorded, mine, where=where, fields=mine, error=DatasetError,
+                   fix="use another --out directory, or the settings it was collected with")
 
 
-def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | None = None, progress: bool = True) -> dict:
+def _prepare_out(out: pathlib.Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"--out {out} is an existing file, not a dataset directory: "
+                           "pass a directory (a new one, or one `rpt-torchrl collect` wrote).")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # e.g. a parent is a file
+        raise DatasetError(f"--out {out} cannot be created ({err.strerror}): pass a directory path.") from err
+
+
+def _shutdown(collector, bar: _Progress) -> None:
+    """Stops the collector; while Ctrl-C propagates, its workers may already be gone: errors are moot then."""
+    interrupted = isinstance(sys.exc_info()[1], KeyboardInterrupt)
+    try:
+        collector.shutdown()
+    except Exception:
+        if not interrupted:
+            raise
+    finally:
+        bar.close()
+
+
+def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | None = None,
+            progress: bool = True) -> dict:
     """Collects ``config.episodes`` expert episodes into ``out`` (or tops it up), returns meta.
 
-    Rerunning with the same config resumes an interrupted collection or, with more
-    ``episodes``, appends to a finished one; a different config raises ``DatasetError``.
+    Each finished episode is on disk as soon as it completes. Rerunning with the same config
+    resumes an interrupted collection or, with more ``episodes``, appends to a finished one.
+
+    Args:
+        config: what to collect.
+        out: the dataset directory (created if missing).
+
+    Keyword Args:
+        command: the command line, recorded in ``meta.json``. Defaults to ``None``.
+        progress: show a tqdm bar. Defaults to ``True``.
+
+    Raises:
+        DatasetError: ``out`` is a file, or was collected with another config.
+        CollectionInterrupted: on Ctrl-C, after the finished episodes are safely stored.
+
+    Examples:
+        >>> import tempfile
+        >>> meta = collect(CollectConfig("pick", 1, from_pixels=False), tempfile.mkdtemp(), progress=False)
+        >>> meta["num_episodes"], meta["episodes"][0]["seed"]
+        (1, 0)
     """
+    out = pathlib.Path(out)
+    _prepare_out(out)
+    partial = out / "partial"
+    try:
+        return _collect(config, out, partial, command=command, progress=progress)
+    except KeyboardInterrupt:
+        meta = read_meta(out) if (out / META_FILE).exists() else None
+        prior = [a for a in meta["attempts"] if a["stored"]] if meta else []
+        shard_attempts, _ = _read_partial(partial, {a["episode"] for a in prior})
+        kept = len(prior) + sum(a["stored"] for a in shard_attempts)
+        raise CollectionInterrupted(kept=kept, wanted=config.episodes, out=out) from None
+
+
+def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *, command: str | None,
+             progress: bool) -> dict:
     from torchrl.collectors import Collector, MultiSyncCollector
 
-    out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    partial = out / "partial"
     old_meta = read_meta(out) if (out / META_FILE).exists() else None
     if old_meta is not None:
         _check_same(config, old_meta["collection"], out)
@@ -197,11 +271,11 @@ def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | Non
     write_json_atomic(partial / "config.json", config.identity())
 
     prior_attempts = list(old_meta["attempts"]) if old_meta else []
-    shard_attempts, shard_dirs = _read_partial(partial)
+    known = {a["episode"] for a in prior_attempts}
+    shard_attempts, shard_dirs = _read_partial(partial, known)
     attempts = prior_attempts + shard_attempts
     stored = sum(a["stored"] for a in attempts)
     next_id = max((a["episode"] for a in attempts), default=-1) + 1
-    shard_index = len(list(partial.glob("shard-*")))
 
     if stored < config.episodes:
         policy = ScriptedExpert(config.task, noise=config.noise, seed=config.seed)
@@ -210,15 +284,16 @@ def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | Non
             functools.partial(collection_env, config, range(next_id + i, 2**62, w)) for i in range(w)
         ]
         frames = 64 * w
-        if w == 1:
-            collector = Collector(env_fns[0], policy, frames_per_batch=frames, total_frames=-1)
-        else:
-            collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames, total_frames=-1)
         bar = _Progress(config.episodes, stored, progress)
+        collector = None
+        shard_index = _next_shard(partial)
         pending: dict[int, list[TensorDictBase]] = {}
-        buffer: list[TensorDictBase] = []
-        buffer_attempts: list[dict] = []
         try:
+            if w == 1:
+                collector = Collector(env_fns[0], policy, frames_per_batch=frames, total_frames=-1)
+            else:
+                collector = MultiSyncCollector(env_fns, policy, frames_per_batch=frames, total_frames=-1)
+            # Not trajs_per_batch: it hides batch ends (attempts end with them) and orders workers by racy traj_ids.
             for batch in collector:
                 for rows in _episode_runs(batch):
                     episode = int(rows[EPISODE_KEY][0])
@@ -231,23 +306,18 @@ def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | Non
                     success = bool(steps["next", "success"].any())
                     keep = (success or config.keep_failures) and stored < config.episodes
                     record = {"episode": episode, "success": success, "length": steps.shape[0], "stored": keep}
-                    buffer_attempts.append(record)
-                    if keep:
-                        buffer.append(steps)
-                        stored += 1
+                    _write_shard(partial, shard_index, steps if keep else None, record)
+                    shard_index += 1
+                    stored += int(keep)
                     bar.update(int(keep), steps.shape[0], success)
-                    if len(buffer) >= config.shard_episodes or stored >= config.episodes:
-                        _write_shard(partial, shard_index, buffer, buffer_attempts)
-                        shard_index += 1
-                        buffer, buffer_attempts = [], []
                 if stored >= config.episodes:
                     break
-            if buffer_attempts:
-                _write_shard(partial, shard_index, buffer, buffer_attempts)
         finally:
-            collector.shutdown()
-            bar.close()
-        shard_attempts, shard_dirs = _read_partial(partial)
+            if collector is not None:
+                _shutdown(collector, bar)
+            else:
+                bar.close()
+        shard_attempts, shard_dirs = _read_partial(partial, known)
         attempts = prior_attempts + shard_attempts
     elif not shard_dirs and old_meta is not None:
         logger.info("%s already holds %d episodes; nothing to collect.", out, stored)
@@ -276,44 +346,49 @@ def _episode_runs(batch: TensorDictBase):
 
 
 def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
-    """One memmap of all stored episodes in id order, then ``meta.json``, then cleanup."""
-    sources = []
-    if old_meta is not None:
-        sources.append(TensorDict.load_memmap(out / old_meta["data_dir"]))
-    sources += [TensorDict.load_memmap(d) for d in shard_dirs]
+    """One memmap of all stored episodes in id order, then ``meta.json``, then cleanup.
+
+    Shards are opened one at a time: a long collection has thousands, of ~20 memory maps each,
+    more than a process may hold at once.
+    """
+    old = TensorDict.load_memmap(out / old_meta["data_dir"]) if old_meta is not None else None
+    sources = ([None] if old is not None else []) + list(shard_dirs)  # None: the previous consolidation
     if not sources:
         raise DatasetError(
             f"no episode of {config.task} succeeded in {len(attempts)} attempts; nothing to store "
             "(use --keep-failures to keep failed episodes)."
         )
-    pieces = []  # (episode id, source index, row slice), in id order
-    for s, src in enumerate(sources):
-        ids = src[EPISODE_KEY]
-        values, counts = torch.unique_consecutive(ids, return_counts=True)
+
+    def load(source):
+        return old if source is None else TensorDict.load_memmap(source)
+
+    pieces = []  # (episode id, source, row slice), sorted by id below
+    for source in sources:
+        values, counts = torch.unique_consecutive(load(source)[EPISODE_KEY], return_counts=True)
         start = 0
         for value, count in zip(values.tolist(), counts.tolist()):
-            pieces.append((value, s, slice(start, start + count)))
+            pieces.append((value, source, slice(start, start + count)))
             start += count
-    pieces.sort()
+    pieces.sort(key=lambda p: p[0])
     total = sum(p[2].stop - p[2].start for p in pieces)
     version = (old_meta["data_version"] + 1) if old_meta else 0
     data_dir = out / f"data-{version}"
-    template = sources[0][0].to_tensordict()
-    tmp = data_dir.with_name(data_dir.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    data = template.expand(total).memmap_like(tmp)
-    row = 0
+    template = load(sources[0])[0].to_tensordict()
     lengths = []
-    for _, s, rows in pieces:
-        n = rows.stop - rows.start
-        data[row : row + n] = sources[s][rows]
-        row += n
-        lengths.append(n)
-    data.memmap_(tmp)
-    if data_dir.exists():  # left by a run killed between this rename and meta.json
-        shutil.rmtree(data_dir)
-    os.replace(tmp, data_dir)
+    # replace=True: a data-<version> left by a run killed between its rename and meta.json is redone.
+    with atomic_directory(data_dir, replace=True) as tmp:
+        data = template.expand(total).memmap_like(tmp)
+        row = 0
+        current, opened = object(), None
+        for _, source, rows in pieces:
+            if source is not current:
+                current, opened = source, load(source)
+            n = rows.stop - rows.start
+            data[row : row + n] = opened[rows]
+            row += n
+            lengths.append(n)
+        data.memmap_(tmp)
+        del data, opened
     data = TensorDict.load_memmap(data_dir)
 
     stored = sorted((a for a in attempts if a["stored"]), key=lambda a: a["episode"])

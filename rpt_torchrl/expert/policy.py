@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from rpt_torchrl.expert.kinematics import FrankaKinematics
 from rpt_torchrl.expert.planner import ExpertNoise, PickPlacePlanner
-from rpt_torchrl.keys import ACTION_KEY, PRIVILEGED, STATE_KEY
+from rpt_torchrl.keys import ACTION_KEY, PRIVILEGED, STATE_KEY, read_keys
 
 _PRIVILEGED_INPUTS = ("object_pos", "object_quat", "object_size", "target", "goal_pos")
 
@@ -32,7 +32,9 @@ class ScriptedExpert(TensorDictModuleBase):
         state_key, action_key, privileged_key, init_key: TensorDict keys.
         episode_key: where an episode id may be found (collection writes one); when present,
             each episode's noise is drawn from ``RandomState([seed, episode])``, so a
-            demonstration is a function of the seed and its episode id alone.
+            demonstration is a function of the seed and its episode id alone. It is in
+            ``in_keys`` but optional (absent: the noise comes from one stream seeded ``seed``);
+            ``None`` never reads it.
 
     Examples:
         >>> from rpt_torchrl.envs import make_env
@@ -66,7 +68,8 @@ class ScriptedExpert(TensorDictModuleBase):
         self.init_key = init_key
         self.episode_key = episode_key
         self.seed = seed
-        self.in_keys = [state_key, init_key] + [(privileged_key, k) for k in _PRIVILEGED_INPUTS]
+        self._required_keys = [state_key, init_key] + [(privileged_key, k) for k in _PRIVILEGED_INPUTS]
+        self.in_keys = self._required_keys + ([episode_key] if episode_key is not None else [])
         self.out_keys = [action_key]
         self._planners: list[PickPlacePlanner] = []
         PickPlacePlanner(task, kinematics=self.kinematics)  # validates the task name now
@@ -89,15 +92,17 @@ class ScriptedExpert(TensorDictModuleBase):
                 "torchrl.envs.InitTracker() to the environment (make_env does this)."
             )
         flat = tensordict.reshape(-1)
-        state = flat.get(self.state_key).detach().cpu().numpy()
-        is_init = flat.get(self.init_key).reshape(-1).cpu().numpy()
-        privileged = flat.get(self.privileged_key).select(*_PRIVILEGED_INPUTS).cpu()
-        episode = flat.get(self.episode_key, None)
+        state, is_init, *poses = read_keys(flat, self._required_keys, owner="ScriptedExpert",
+                                           fix="run it on a make_env environment, which has the state and privileged poses")
+        state = state.detach().cpu().numpy()
+        is_init = is_init.reshape(-1).cpu().numpy()
+        privileged = [{k: p[b].cpu().numpy() for k, p in zip(_PRIVILEGED_INPUTS, poses)} for b in range(flat.shape[0])]
+        episode = flat.get(self.episode_key, None) if self.episode_key is not None else None
         episode = episode.reshape(-1).cpu().numpy() if episode is not None else None
         actions = np.empty((flat.shape[0], 8), dtype=np.float32)
         for b in range(flat.shape[0]):
             planner = self._planner(b)
-            obs = {k: privileged[b][k].numpy() for k in _PRIVILEGED_INPUTS}
+            obs = privileged[b]
             if is_init[b]:
                 if episode is not None:
                     planner.random = np.random.RandomState([self.seed or 0, int(episode[b])])

@@ -16,10 +16,47 @@ from rpt_torchrl.keys import (
     CONTEXT_LATENT_KEY,
     CONTEXT_STATE_KEY,
     CONTEXT_VALID_KEY,
+    read_keys,
 )
 from rpt_torchrl.models.config import RPTConfig
 from rpt_torchrl.models.freeze import Trainable, set_trainable
-from rpt_torchrl.models.sensorimotor import SensorimotorTransformer
+from rpt_torchrl.models.sensorimotor import MaskedSensorimotorModel, SensorimotorTransformer
+
+CONTEXT_FIX = ("build the context with rpt_torchrl.policy.SensorimotorContext (in the env) or "
+               "rpt_torchrl.train.windows.context_windows (from a dataset)")
+"""What to do about a missing context entry: the two places that build contexts."""
+
+
+def context_keys(latent_key: NestedKey, state_key: NestedKey, action_key: NestedKey,
+                 valid_key: NestedKey | None) -> list[NestedKey]:
+    """The ``in_keys`` of a module reading a context window: ``valid_key`` only where it is not ``None``."""
+    return [latent_key, state_key, action_key] + ([valid_key] if valid_key is not None else [])
+
+
+def read_context(tensordict: TensorDictBase, in_keys: Sequence[NestedKey], *, owner: str,
+                 valid_key: NestedKey | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                                       torch.Size]:
+    """``latent, state, action, valid`` of a context window flattened to one batch dim ``[B, T, …]``,
+    and the batch dims ``lead`` before ``T`` (``valid`` is ``None`` when ``valid_key`` is)."""
+    fix = CONTEXT_FIX
+    if valid_key is not None:
+        fix += ", or pass valid_key=None if the context has no padding"
+    values = read_keys(tensordict, in_keys, owner=owner, fix=fix)
+    latent, state, action = values[:3]
+    valid = values[3] if valid_key is not None else None
+    lead = state.shape[:-2]  # any batch dims before [T, dim]
+    flat = lambda x: x.reshape(-1, *x.shape[len(lead):]) if x is not None else None  # noqa: E731
+    return flat(latent), flat(state), flat(action), flat(valid), lead
+
+
+def as_network(net: SensorimotorTransformer | MaskedSensorimotorModel, owner: str) -> SensorimotorTransformer:
+    """The :class:`SensorimotorTransformer` of ``net`` (a ``MaskedSensorimotorModel`` gives its ``.net``)."""
+    if isinstance(net, MaskedSensorimotorModel):
+        net = net.net
+    if not isinstance(net, SensorimotorTransformer):
+        raise TypeError(f"{owner} takes a SensorimotorTransformer, a MaskedSensorimotorModel or an RPTConfig; "
+                        f"got {type(net).__name__}: pass load_pretrained(run).net or an RPTConfig.")
+    return net
 
 
 def past_mask_indices(config: RPTConfig, mask_past: Sequence[str]) -> list[int]:
@@ -66,19 +103,29 @@ class ActionChunkActor(TensorDictModuleBase):
     so the actor must read the current observation.
 
     Args:
-        net: a (pre-trained) :class:`~rpt_torchrl.models.SensorimotorTransformer`, or an
-            :class:`~rpt_torchrl.models.RPTConfig` for one trained from scratch (the paper's
-            "MVP baseline": same frozen vision, same trunk, no sensorimotor pre-training).
+        net: a (pre-trained) :class:`~rpt_torchrl.models.SensorimotorTransformer` (or the
+            :class:`~rpt_torchrl.models.MaskedSensorimotorModel` holding it: its ``.net`` is
+            used), or an :class:`~rpt_torchrl.models.RPTConfig` for one trained from scratch
+            (the paper's "MVP baseline": same frozen vision, same trunk, no sensorimotor pre-training).
 
     Keyword Args:
-        chunk_size: actions per prediction (default ``config.chunk_size``, 16 in the paper).
+        chunk_size: actions per prediction. Defaults to ``config.chunk_size`` (16 in the paper).
         trainable: ``"all"``, ``"head"`` (linear probe) or ``k`` (last ``k`` blocks + head);
-            see :func:`~rpt_torchrl.models.freeze.set_trainable`.
+            see :func:`~rpt_torchrl.models.freeze.set_trainable`. Defaults to ``"all"``.
         mask_past: modalities (names of ``config.modalities``: the cameras, ``"state"``,
-            ``"action"``) replaced by their mask token at every past step; ``()`` (RPT) shows
-            the whole history.
-        latent_key, state_key, action_key, valid_key: the context entries.
-        chunk_key: where the chunk is written.
+            ``"action"``) replaced by their mask token at every past step. Defaults to ``()``
+            (RPT: the whole history is shown).
+        latent_key: latents ``[*B, T, C, L]``. Defaults to ``("context", "latent")``.
+        state_key: states ``[*B, T, 8]``. Defaults to ``("context", "state")``.
+        action_key: actions ``[*B, T, 8]``. Defaults to ``("context", "action")``.
+        valid_key: bool ``[*B, T]``, ``False`` at padding, which is kept out of attention; it
+            is an input like the others (in ``in_keys``, required). ``None`` declares that the
+            contexts hold no padding: nothing is read and every step is attended to.
+            Defaults to ``("context", "valid")``.
+        chunk_key: where the chunk is written. Defaults to ``("vla_action", "chunk")``.
+
+    Raises:
+        KeyError: at the call, naming an input the tensordict lacks.
 
     Examples:
         >>> import torch
@@ -86,14 +133,19 @@ class ActionChunkActor(TensorDictModuleBase):
         >>> cfg = RPTConfig(latent_dim=8, hidden_dim=16, num_heads=2, num_blocks=1, context_length=4)
         >>> actor = ActionChunkActor(cfg, chunk_size=5)
         >>> td = TensorDict({"context": {"latent": torch.randn(2, 4, 3, 8), "state": torch.randn(2, 4, 8),
-        ...                              "action": torch.randn(2, 4, 8)}}, [2])
+        ...                              "action": torch.randn(2, 4, 8),
+        ...                              "valid": torch.tensor([[False, True, True, True]] * 2)}}, [2])
         >>> actor(td)["vla_action", "chunk"].shape
         torch.Size([2, 5, 8])
+        >>> actor.in_keys[-1]
+        ('context', 'valid')
+        >>> ActionChunkActor(cfg, valid_key=None).in_keys  # contexts without padding
+        [('context', 'latent'), ('context', 'state'), ('context', 'action')]
     """
 
     def __init__(
         self,
-        net: SensorimotorTransformer | RPTConfig,
+        net: SensorimotorTransformer | MaskedSensorimotorModel | RPTConfig,
         *,
         chunk_size: int | None = None,
         trainable: Trainable = "all",
@@ -101,11 +153,11 @@ class ActionChunkActor(TensorDictModuleBase):
         latent_key: NestedKey = CONTEXT_LATENT_KEY,
         state_key: NestedKey = CONTEXT_STATE_KEY,
         action_key: NestedKey = CONTEXT_ACTION_KEY,
-        valid_key: NestedKey = CONTEXT_VALID_KEY,
+        valid_key: NestedKey | None = CONTEXT_VALID_KEY,
         chunk_key: NestedKey = CHUNK_KEY,
     ) -> None:
         super().__init__()
-        self.net = SensorimotorTransformer(net) if isinstance(net, RPTConfig) else net
+        self.net = SensorimotorTransformer(net) if isinstance(net, RPTConfig) else as_network(net, "ActionChunkActor")
         self.config = self.net.config
         self.chunk_size = int(chunk_size or self.config.chunk_size)
         if self.chunk_size < 1:
@@ -120,7 +172,7 @@ class ActionChunkActor(TensorDictModuleBase):
         self.trainable = trainable
         self.trainable_names = set_trainable(self.net, trainable, heads=self.head)
         self.valid_key = valid_key
-        self.in_keys = [latent_key, state_key, action_key]
+        self.in_keys = context_keys(latent_key, state_key, action_key, valid_key)
         self.out_keys = [chunk_key]
 
     def train(self, mode: bool = True) -> ActionChunkActor:
@@ -137,11 +189,8 @@ class ActionChunkActor(TensorDictModuleBase):
         return self.head(token).view(state.shape[0], self.chunk_size, self.config.action_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        latent, state, action = (tensordict.get(k) for k in self.in_keys)
-        valid = tensordict.get(self.valid_key, None)
-        lead = state.shape[:-2]  # any batch dims before [T, dim]
-        flat = lambda x, n: x.reshape(-1, *x.shape[len(lead):]) if x is not None else None  # noqa: E731
-        chunk = self.predict(flat(latent, 3), flat(state, 2), flat(action, 2), flat(valid, 1))
+        *context, lead = read_context(tensordict, self.in_keys, owner="ActionChunkActor", valid_key=self.valid_key)
+        chunk = self.predict(*context)
         chunk = self.net.tokenizer.action_norm.denormalize(chunk)
         tensordict.set(self.out_keys[0], chunk.reshape(*lead, self.chunk_size, self.config.action_dim))
         return tensordict

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from rpt_torchrl.keys import ACTION_KEY, LATENT_KEY, STATE_KEY
+from rpt_torchrl.keys import ACTION_KEY, LATENT_KEY, STATE_KEY, read_keys  # noqa: F401  -- re-exported
 from rpt_torchrl.models.config import RPTConfig
 from rpt_torchrl.models.masking import MASK_SAMPLERS
 from rpt_torchrl.models.tokenizer import SensorimotorTokenizer
@@ -88,23 +88,33 @@ class SensorimotorTransformer(nn.Module):
         return preds, targets
 
 
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
+
+
 class MaskedSensorimotorModel(TensorDictModuleBase):
     """RPT's masked model as a ``TensorDictModule`` over windows ``[B, T, …]``.
 
-    Reads latents ``[B, T, C, L]``, states and actions ``[B, T, 8]``; samples a mask with the
-    configured strategy unless the input already holds one at ``mask_key`` (bool ``[B, T, M]``,
-    ``True`` = masked); writes the mask, and per modality (``config.modalities``: the cameras,
-    ``"state"``, ``"action"``) the prediction under ``prediction_key`` and the standardized
-    target under ``target_key``. The loss (:class:`~rpt_torchrl.objectives.MaskedPredictionLoss`)
-    compares them at masked positions only.
+    Reads latents ``[B, T, C, L]``, states and actions ``[B, T, 8]``, and the mask at
+    ``mask_key`` (bool ``[B, T, M]``, ``True`` = masked) where the input holds one; where it
+    does not, it samples one with the configured strategy (like a recurrent module's hidden
+    state, the mask is an optional input: it is in ``in_keys``, and ``td.select(*in_keys,
+    strict=False)`` keeps it when present). Writes the mask, and per modality
+    (``config.modalities``: the cameras, ``"state"``, ``"action"``) the prediction under
+    ``prediction_key`` and the standardized target under ``target_key``. The loss
+    (:class:`~rpt_torchrl.objectives.MaskedPredictionLoss`) compares them at masked positions only.
 
     Args:
         net: a :class:`SensorimotorTransformer`, or an :class:`RPTConfig` to build one.
 
     Keyword Args:
-        latent_key, state_key, action_key: input keys.
-        mask_key, prediction_key, target_key: output keys (the last two get one entry per modality).
-        generator: random generator for the masks (``None``: torch's global one).
+        latent_key: latents ``[B, T, C, L]``. Defaults to ``("observation", "latent")``.
+        state_key: states ``[B, T, 8]``. Defaults to ``("observation", "state")``.
+        action_key: actions ``[B, T, 8]``. Defaults to ``"action"``.
+        mask_key: the mask read when present, and written. Defaults to ``("rpt", "mask")``.
+        prediction_key: root of the predictions, one entry per modality. Defaults to ``("rpt", "prediction")``.
+        target_key: root of the targets, one entry per modality. Defaults to ``("rpt", "target")``.
+        generator: random generator for the masks. Defaults to ``None`` (torch's global one).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -115,6 +125,8 @@ class MaskedSensorimotorModel(TensorDictModuleBase):
         >>> td = model(td)
         >>> td["rpt", "mask"].shape, td["rpt", "prediction", "action"].shape
         (torch.Size([2, 4, 5]), torch.Size([2, 4, 8]))
+        >>> model.in_keys
+        [('observation', 'latent'), ('observation', 'state'), 'action', ('rpt', 'mask')]
     """
 
     def __init__(
@@ -132,13 +144,40 @@ class MaskedSensorimotorModel(TensorDictModuleBase):
         super().__init__()
         self.net = SensorimotorTransformer(net) if isinstance(net, RPTConfig) else net
         self.config: RPTConfig = (net if isinstance(net, RPTConfig) else net.config)
-        self.mask_key = mask_key
         self.generator = generator
-        self.in_keys = [latent_key, state_key, action_key]
-        as_tuple = lambda k: k if isinstance(k, tuple) else (k,)  # noqa: E731
-        self.prediction_keys = [(*as_tuple(prediction_key), m) for m in self.config.modalities]
-        self.target_keys = [(*as_tuple(target_key), m) for m in self.config.modalities]
-        self.out_keys = [mask_key, *self.prediction_keys, *self.target_keys]
+        self.set_keys(latent=latent_key, state=state_key, action=action_key, mask=mask_key,
+                      prediction=prediction_key, target=target_key)
+
+    def set_keys(self, *, latent: NestedKey | None = None, state: NestedKey | None = None,
+                 action: NestedKey | None = None, mask: NestedKey | None = None,
+                 prediction: NestedKey | None = None, target: NestedKey | None = None) -> None:
+        """Changes the keys read and written (``None`` keeps a key as it is).
+
+        :meth:`MaskedPredictionLoss.set_keys <rpt_torchrl.objectives.MaskedPredictionLoss>` calls it,
+        so configuring the loss configures what its model reads.
+        """
+        for name, value in (("latent_key", latent), ("state_key", state), ("action_key", action),
+                            ("mask_key", mask), ("prediction_key", prediction), ("target_key", target)):
+            if value is not None:
+                setattr(self, name, value)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return [self.latent_key, self.state_key, self.action_key, self.mask_key]
+
+    @property
+    def prediction_keys(self) -> list[tuple]:
+        """One key per modality under ``prediction_key``."""
+        return [(*_as_tuple(self.prediction_key), m) for m in self.config.modalities]
+
+    @property
+    def target_keys(self) -> list[tuple]:
+        """One key per modality under ``target_key``."""
+        return [(*_as_tuple(self.target_key), m) for m in self.config.modalities]
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        return [self.mask_key, *self.prediction_keys, *self.target_keys]
 
     def sample_mask(self, batch: int, steps: int, device: torch.device | str = "cpu", *,
                     generator: torch.Generator | None = None) -> torch.Tensor:
@@ -151,13 +190,15 @@ class MaskedSensorimotorModel(TensorDictModuleBase):
                        generator=generator or self.generator, device=device)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        latent, state, action = (tensordict.get(k) for k in self.in_keys)
+        latent, state, action = read_keys(
+            tensordict, [self.latent_key, self.state_key, self.action_key], owner=type(self).__name__,
+            fix="sample windows [B, T] of an encoded dataset (window_sampler or tiled_windows)")
         if state.dim() != 3:
             raise ValueError(
-                f"expected windows [B, T, {self.config.state_dim}] at {self.in_keys[1]}, got {tuple(state.shape)}: "
+                f"expected windows [B, T, {self.config.state_dim}] at {self.state_key}, got {tuple(state.shape)}: "
                 "sample with the dataset's window_sampler (output_layout='batch_time')."
             )
-        mask = tensordict.get(self.mask_key, None)
+        mask = tensordict.get(self.mask_key, None)  # optional: sampled when absent
         if mask is None:
             mask = self.sample_mask(state.shape[0], state.shape[1], state.device)
         preds, targets = self.net(latent, state, action, mask)

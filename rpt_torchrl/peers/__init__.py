@@ -65,7 +65,7 @@ def build_peer(
         action_dim: action size. Defaults to ``8``.
         chunk_size: actions per prediction ``H``. Defaults to ``16`` (RPT's).
         statistics: ``{"latent"|"state"|"action": {"mean", "std"}}`` of the training data
-            (:func:`~rpt_torchrl.train.pretrain.input_statistics`), stored in the actor's state
+            (:func:`~rpt_torchrl.data.encoded.input_statistics`), stored in the actor's state
             dict; ``None`` leaves the identity, for an actor whose state dict is loaded next.
         config: the method's :class:`ACTConfig` or :class:`DiffusionConfig`. Defaults to
             ``None`` (its defaults).

@@ -22,7 +22,10 @@ from torchrl.modules.models import ACTModel
 from torchrl.objectives import ACTLoss, LossModule
 
 from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
-from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid, read_entry
+from rpt_torchrl.keys import read_keys
+from rpt_torchrl.models.actor import CONTEXT_FIX
+from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid
+
 
 
 @dataclasses.dataclass
@@ -179,7 +182,7 @@ class ACTChunkActor(TensorDictModuleBase):
         return self.net.config
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        latent, state = (read_entry(tensordict, key, reader=type(self).__name__) for key in self.in_keys)
+        latent, state = read_keys(tensordict, self.in_keys, owner=type(self).__name__, fix=CONTEXT_FIX)
         tensordict.set(self.out_keys[0], self.net(latent, state))
         return tensordict
 
@@ -305,9 +308,9 @@ class ACTChunkLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         keys, reader = self.tensor_keys, type(self).__name__
-        observation = self.inputs(read_entry(tensordict, keys.latent, reader=reader),
-                                  read_entry(tensordict, keys.state, reader=reader))
-        target = self.inputs.normalize_actions(read_entry(tensordict, keys.chunk, reader=reader))
+        latent, state, chunk = read_keys(tensordict, [keys.latent, keys.state, keys.chunk], owner=reader, fix=CONTEXT_FIX)
+        observation = self.inputs(latent, state)
+        target = self.inputs.normalize_actions(chunk)
         is_pad = tensordict.get(keys.pad, None) if keys.pad is not None else None
         if is_pad is None:
             is_pad = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)

@@ -25,11 +25,14 @@ from torchrl.modules import DiffusionActor
 from torchrl.objectives import DiffusionBCLoss, LossModule
 
 from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
-from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid, read_entry
+from rpt_torchrl.keys import read_keys
+from rpt_torchrl.models.actor import CONTEXT_FIX
+from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid
 
 
 MAX_TERMINAL_ALPHA_BAR = 0.01
 """The most signal ``ᾱ_T`` a schedule may leave at its last step (DDPM's 1000 steps leave 4e-5)."""
+
 
 
 @dataclasses.dataclass
@@ -286,7 +289,7 @@ class DiffusionChunkActor(TensorDictModuleBase):
         return self.net.config
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        latent, state = (read_entry(tensordict, key, reader=type(self).__name__) for key in self.in_keys)
+        latent, state = read_keys(tensordict, self.in_keys, owner=type(self).__name__, fix=CONTEXT_FIX)
         tensordict.set(self.out_keys[0], self.net(latent, state))
         return tensordict
 
@@ -372,9 +375,9 @@ class DiffusionChunkLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         keys, reader = self.tensor_keys, type(self).__name__
-        observation = self.inputs(read_entry(tensordict, keys.latent, reader=reader),
-                                  read_entry(tensordict, keys.state, reader=reader))
-        target = self.inputs.normalize_actions(read_entry(tensordict, keys.chunk, reader=reader))
+        latent, state, chunk = read_keys(tensordict, [keys.latent, keys.state, keys.chunk], owner=reader, fix=CONTEXT_FIX)
+        observation = self.inputs(latent, state)
+        target = self.inputs.normalize_actions(chunk)
         is_pad = tensordict.get(keys.pad, None) if keys.pad is not None else None
         if is_pad is None:
             is_pad = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)

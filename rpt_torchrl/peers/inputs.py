@@ -29,24 +29,6 @@ def check_positive(**values: int) -> None:
             raise ValueError(f"{name} must be an int >= 1; got {value!r}.")
 
 
-def read_entry(tensordict: TensorDictBase, key: NestedKey, *, reader: str) -> torch.Tensor:
-    """``tensordict[key]``, or a ``KeyError`` naming the whole key and who needed it.
-
-    Examples:
-        >>> from tensordict import TensorDict
-        >>> try:
-        ...     read_entry(TensorDict({"a": torch.zeros(1)}, []), ("context", "state"), reader="MyActor")
-        ... except KeyError as error:
-        ...     print(error.args[0])
-        MyActor reads ('context', 'state'), which the input does not hold (its entries: ['a']).
-    """
-    value = tensordict.get(key, None)
-    if value is None:
-        present = sorted(tensordict.keys(True, True), key=str)
-        raise KeyError(f"{reader} reads {key!r}, which the input does not hold (its entries: {present}).")
-    return value
-
-
 def unit_statistics(*, latent_dim: int, state_dim: int = STATE_DIM,
                     action_dim: int = ACTION_DIM) -> dict[str, dict[str, torch.Tensor]]:
     """Zero-mean, unit-std statistics (the identity standardization), for examples and tests.
@@ -123,7 +105,7 @@ class PeerInputs(nn.Module):
     def set_statistics(self, statistics: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
         """Sets the standardization from ``{"latent"|"state"|"action": {"mean", "std"}}``.
 
-        The dataset statistics of :func:`~rpt_torchrl.train.pretrain.input_statistics`: latents
+        The dataset statistics of :func:`~rpt_torchrl.data.encoded.input_statistics`: latents
         over cameras too (``[D]``), states ``[S]``, actions ``[A]``. All three are required, so
         a peer never runs half-standardized.
         """

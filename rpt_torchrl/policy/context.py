@@ -86,7 +86,7 @@ class SensorimotorContext(Transform):
             window.select(tensordict_reset.batch_dims, -1).copy_(obs)
             out[out_key] = window
         spec = self.parent.full_action_spec[self.action_key]
-        action = spec.zero(tensordict_reset.batch_size)
+        action = spec.zero()  # [*B, dim]: the spec already has the env's batch dims (zero(B) would repeat them)
         out[self.context_action_key] = action.new_zeros(*tensordict_reset.batch_size, self.context_length,
                                                         *action.shape[tensordict_reset.batch_dims:])
         valid = torch.zeros(*tensordict_reset.batch_size, self.context_length, dtype=torch.bool,

@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from rpt_torchrl.expert import ScriptedExpert
 from rpt_torchrl.expert.policy import _PRIVILEGED_INPUTS
 from rpt_torchrl.keys import CHUNK_KEY, EPISODE_KEY, PRIVILEGED, STATE_KEY
+from rpt_torchrl.keys import read_keys
 
 
 class ExpertChunkOracle(TensorDictModuleBase):
@@ -25,8 +26,18 @@ class ExpertChunkOracle(TensorDictModuleBase):
         task: the task name.
 
     Keyword Args:
-        chunk_size: actions per chunk.
-        advance: actions executed per query (``MultiStepActorWrapper``'s ``replan_interval``).
+        chunk_size: actions per chunk. Defaults to ``16``.
+        advance: actions executed per query (``MultiStepActorWrapper``'s ``replan_interval``;
+            ``1`` under temporal ensembling). Defaults to ``chunk_size``.
+
+    Raises:
+        KeyError: at the call, naming an input the tensordict lacks.
+
+    Examples:
+        >>> from rpt_torchrl.policy import policy_env
+        >>> env = policy_env("pick", encoder=None, context_length=4, episode_ids=range(1))
+        >>> ExpertChunkOracle("pick", chunk_size=4)(env.reset())["vla_action", "chunk"].shape
+        torch.Size([4, 8])
     """
 
     def __init__(self, task: str, *, chunk_size: int = 16, advance: int | None = None) -> None:
@@ -39,6 +50,8 @@ class ExpertChunkOracle(TensorDictModuleBase):
         self._planners: dict[int, object] = {}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        read_keys(tensordict, self.in_keys, owner="ExpertChunkOracle",
+                  fix="run it in policy_env(..., episode_ids=...), whose env writes privileged poses and episode ids")
         flat = tensordict.reshape(-1)
         chunks = torch.empty(flat.shape[0], self.chunk_size, 8)
         for b in range(flat.shape[0]):

@@ -93,7 +93,8 @@ def make_policy(actor: TensorDictModuleBase, *, chunk_size: int, replan_interval
         replan_interval: execute this many actions of each chunk before re-querying
             (``MultiStepActorWrapper``; default ``H``, as in the paper; 1 re-plans every step).
         temporal_ensemble: query every step and ensemble overlapping chunks with this decay
-            (:class:`TemporalEnsembleWrapper`) instead.
+            (:class:`TemporalEnsembleWrapper`, whose history travels in the tensordict at
+            ``("ensemble", "chunks"|"valid")``) instead.
     """
     if temporal_ensemble is not None:
         if replan_interval not in (None, 1):

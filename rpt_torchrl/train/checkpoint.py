@@ -1,14 +1,14 @@
-"""Training checkpoints: written atomically, read with a clear error, random state included."""
+"""Training checkpoints: written atomically, read with a clear error, every random state included."""
 
 from __future__ import annotations
 
 import os
 import pathlib
-import random
+from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
 import torch
+from torchrl.checkpoint import GlobalRNGState
 
 from rpt_torchrl.atomic import save_torch_atomic as save_atomic  # noqa: F401  -- re-exported
 from rpt_torchrl.errors import CheckpointError
@@ -25,7 +25,7 @@ def load_checkpoint(path: str | os.PathLike, *, kind: str | None = None) -> dict
         path: ``RUN/`` or ``RUN/checkpoint.pt``.
 
     Keyword Args:
-        kind: expected ``"pretrain"`` or ``"finetune"``; ``None`` accepts either.
+        kind: expected ``"pretrain"``, ``"finetune"`` or ``"mae"``; ``None`` accepts any. Defaults to ``None``.
     """
     path = pathlib.Path(path)
     if path.is_dir():
@@ -48,25 +48,42 @@ def load_checkpoint(path: str | os.PathLike, *, kind: str | None = None) -> dict
 
 
 def rng_state() -> dict[str, Any]:
-    """Python, numpy and torch random states (what an exact resume needs)."""
-    name, keys, pos, has_gauss, gauss = np.random.get_state()
-    return {
-        "python": random.getstate(),
-        # As a tensor, so that the checkpoint loads with weights_only=True.
-        "numpy": [name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)],
-        "torch": torch.get_rng_state(),
-    }
+    """Every random state an exact resume needs: Python, numpy, torch's CPU generator and, once
+    CUDA (or XPU, MPS) is in use, every device generator, where the masks are drawn.
+
+    TorchRL's :class:`~torchrl.checkpoint.GlobalRNGState` captures them, numpy's keys as a tensor,
+    so the checkpoint loads with ``weights_only=True``.
+
+    Examples:
+        >>> {"python", "numpy", "torch_cpu"} <= set(rng_state())  # plus "torch_cuda" once CUDA is in use
+        True
+    """
+    return GlobalRNGState().state_dict()
 
 
-def set_rng_state(state: dict[str, Any]) -> None:
-    """Restores what :func:`rng_state` captured."""
-    random.setstate(_as_python_state(state["python"]))
-    name, keys, pos, has_gauss, gauss = state["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
-    torch.set_rng_state(state["torch"])
+def set_rng_state(state: Mapping[str, Any], *, where: Any = "the checkpoint") -> None:
+    """Restores what :func:`rng_state` captured (also the ``"torch"`` key of checkpoints written before
+    device generators were saved).
 
+    Keyword Args:
+        where: names the checkpoint in errors. Defaults to ``"the checkpoint"``.
 
-def _as_python_state(state: Any) -> tuple:
-    # torch.load turns tuples into lists; random.setstate wants (version, tuple, gauss).
-    version, internal, gauss = state
-    return (version, tuple(internal), gauss)
+    Raises:
+        CheckpointError: the state holds device generators this machine does not have.
+    """
+    state = dict(state)
+    if "torch" in state:  # written by rpt_torchrl before GlobalRNGState: the CPU generator only
+        state["torch_cpu"] = state.pop("torch")
+    version, internal, gauss = state["python"]  # a list in older checkpoints; random.setstate wants tuples
+    state["python"] = (version, tuple(internal), gauss)
+    state["numpy"] = tuple(state["numpy"])
+    for key, name, module in (("torch_cuda", "CUDA", torch.cuda), ("torch_xpu", "XPU", getattr(torch, "xpu", None))):
+        if key in state:
+            have = module.device_count() if module is not None and module.is_available() else 0
+            if have < len(state[key]):
+                raise CheckpointError(f"{where} holds the random state of {len(state[key])} {name} device(s), this "
+                                      f"machine has {have}: resume on a machine like the one that wrote it.")
+    if "torch_mps" in state and not torch.backends.mps.is_available():
+        raise CheckpointError(f"{where} holds the random state of an MPS device, this machine has none: resume on "
+                              "a machine like the one that wrote it.")
+    GlobalRNGState().load_state_dict(state)

@@ -6,24 +6,29 @@ import logging
 import os
 import pathlib
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import BCLoss
 
+from rpt_torchrl.data.encoded import check_same_encoder, input_statistics, load_encoded
 from rpt_torchrl.keys import ACTION_IS_PAD_KEY, CHUNK_KEY, EPISODE_KEY, LATENT_KEY
 from rpt_torchrl.models import ActionChunkActor, RPTConfig, SensorimotorTransformer, StandardizedSquaredError
 from rpt_torchrl.models.freeze import Trainable
+from rpt_torchrl.peers import PEER_CONFIGS, ACTConfig, DiffusionConfig, build_peer, peer_from_record, peer_record
 from rpt_torchrl.train.checkpoint import load_checkpoint
 from rpt_torchrl.train.loop import TrainConfig, fit
-from rpt_torchrl.train.pretrain import input_statistics, load_encoded, load_pretrained
+from rpt_torchrl.train.pretrain import load_pretrained
 from rpt_torchrl.train.windows import context_windows, episode_windows, select_episodes, steps_per_epoch
 
 log = logging.getLogger(__name__)
 
 SCRATCH = "scratch"
+METHODS = ("rpt", *PEER_CONFIGS)
+"""The fine-tuning methods: RPT's :class:`~rpt_torchrl.models.ActionChunkActor` (pre-trained or
+from scratch) and its peers, TorchRL's ACT and diffusion policy (:mod:`rpt_torchrl.peers`)."""
 
 
 def demo_split(data: TensorDictBase, episodes: int | None, val_fraction: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,9 +53,13 @@ def demo_split(data: TensorDictBase, episodes: int | None, val_fraction: float) 
 
 
 def build_actor(init: str | os.PathLike, *, latent_dim: int, statistics: dict, trainable: Trainable,
-                model_config: RPTConfig | None, chunk_size: int | None,
+                model_config: RPTConfig | None, chunk_size: int | None, encoder: Mapping[str, Any] | None,
                 mask_past: Sequence[str] = ()) -> tuple[ActionChunkActor, dict[str, Any]]:
-    """An actor on a pre-trained trunk (``init`` = a pre-training run) or a fresh one (``"scratch"``)."""
+    """An actor on a pre-trained trunk (``init`` = a pre-training run) or a fresh one (``"scratch"``).
+
+    ``encoder`` is the fine-tuning data's ``meta["encoder"]``: a pre-trained trunk whose run
+    recorded another encoder (sha256 or pooling) is refused, even at the same latent width.
+    """
     if str(init) == SCRATCH:
         config = (model_config or RPTConfig()).replace(latent_dim=latent_dim)
         net = SensorimotorTransformer(config)
@@ -59,6 +68,8 @@ def build_actor(init: str | os.PathLike, *, latent_dim: int, statistics: dict, t
     else:
         if model_config is not None:
             raise ValueError("model_config applies to --init scratch only: a pre-trained run brings its own.")
+        recorded = load_checkpoint(init, kind="pretrain").get("data", {}).get("encoder")
+        check_same_encoder(recorded, encoder, where=init)
         net = load_pretrained(init).net
         if net.config.latent_dim != latent_dim:
             raise ValueError(f"the pre-trained model reads {net.config.latent_dim}-dim latents, the fine-tuning data "
@@ -67,14 +78,26 @@ def build_actor(init: str | os.PathLike, *, latent_dim: int, statistics: dict, t
     return ActionChunkActor(net, chunk_size=chunk_size, trainable=trainable, mask_past=mask_past), origin
 
 
-def bc_loss(actor: ActionChunkActor) -> BCLoss:
-    """TorchRL's ``BCLoss`` on the chunk, padded steps excluded, errors in action standard deviations."""
+def bc_loss(actor) -> BCLoss:
+    """TorchRL's ``BCLoss`` on the chunk, padded steps excluded, errors in action standard deviations.
+
+    ``actor`` is any chunk actor of ours (RPT's or a peer's): the common held-out measure of
+    every arm, on the chunk the actor executes (a peer's in eval mode: ACT at ``z = 0``, the
+    diffusion policy's sampled chunk).
+    """
     with warnings.catch_warnings():
         # TorchRL's LossModule warns about a target-network attribute BCLoss never uses.
         warnings.filterwarnings("ignore", message="The name target_actor_network_params")
-        loss = BCLoss(actor, loss_function=StandardizedSquaredError(actor.net.tokenizer.action_norm.std))
+        loss = BCLoss(actor, loss_function=StandardizedSquaredError(action_statistics(actor).std))
     loss.set_keys(action=CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
     return loss
+
+
+def action_statistics(actor) -> torch.nn.Module:
+    """The action :class:`~rpt_torchrl.models.normalization.Standardizer` of any chunk actor of ours."""
+    if isinstance(actor, ActionChunkActor):
+        return actor.net.tokenizer.action_norm
+    return actor.net.inputs.action_norm
 
 
 @torch.no_grad()
@@ -88,32 +111,57 @@ def mean_loss(loss_module: torch.nn.Module, windows: TensorDictBase, *, batch_si
     return total / windows.shape[0]
 
 
-def load_actor(run: str | os.PathLike) -> tuple[ActionChunkActor, dict[str, Any]]:
-    """The fine-tuned actor of a run (in eval mode) and the run's checkpoint fields (``encoder``, ...)."""
+def load_actor(run: str | os.PathLike) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The fine-tuned actor of a run (in eval mode) and the run's checkpoint fields (``encoder``, ...).
+
+    The actor is an :class:`~rpt_torchrl.models.ActionChunkActor` or, for ``method`` ``act`` /
+    ``diffusion``, the peer's actor; :func:`actor_inputs` says what its env must provide.
+    """
     payload = load_checkpoint(run, kind="finetune")
-    config = RPTConfig.from_dict(payload["model_config"])
-    actor = ActionChunkActor(SensorimotorTransformer(config), chunk_size=payload["chunk_size"],
-                             trainable=payload["trainable"], mask_past=payload.get("mask_past", ()))
+    method = payload.get("method", "rpt")  # runs from before the peers are RPT's
+    if method == "rpt":
+        config = RPTConfig.from_dict(payload["model_config"])
+        actor = ActionChunkActor(SensorimotorTransformer(config), chunk_size=payload["chunk_size"],
+                                 trainable=payload["trainable"], mask_past=payload.get("mask_past", ()))
+    else:
+        actor = peer_from_record(payload["peer"])
     actor.load_state_dict(payload["model"])
     return actor.eval(), payload
+
+
+def actor_inputs(payload: Mapping[str, Any]) -> tuple[tuple[str, ...], int]:
+    """``(cameras, context_length)`` of a fine-tuned run: the latents and window its env must build."""
+    if payload.get("method", "rpt") == "rpt":
+        config = RPTConfig.from_dict(payload["model_config"])
+        return tuple(config.cameras), config.context_length
+    return tuple(payload["cameras"]), int(payload["context_length"])
 
 
 def finetune(
     data: str | os.PathLike | Sequence[str | os.PathLike],
     out: str | os.PathLike,
     *,
+    method: str = "rpt",
     init: str | os.PathLike = SCRATCH,
     trainable: Trainable = "all",
     episodes: int | None = None,
     chunk_size: int | None = None,
     mask_past: Sequence[str] = (),
     model_config: RPTConfig | None = None,
+    peer_config: ACTConfig | DiffusionConfig | None = None,
     train_config: TrainConfig | None = None,
     resume: bool = False,
     stop_after: int | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Fine-tunes an :class:`~rpt_torchrl.models.ActionChunkActor` with ``BCLoss``; returns the summary.
+    """Fine-tunes a chunk actor by behaviour cloning on demonstrations; returns the summary.
+
+    ``method="rpt"``: an :class:`~rpt_torchrl.models.ActionChunkActor` (pre-trained with
+    ``init=RUN`` or from scratch) with TorchRL's ``BCLoss``. ``"act"`` / ``"diffusion"``: TorchRL's
+    ACT (``ACTLoss``) or diffusion policy (``DiffusionBCLoss``) on the same latents and state at
+    the current step (:mod:`rpt_torchrl.peers`). Every arm samples the same windows, predicts the
+    same chunk and is validated on the same held-out ``bc_loss`` (standardized squared error of
+    the chunk it executes); a peer also reports its own objective as ``objective``.
 
     One sample per demonstration step (targets at every step, the first ``T-1`` included, with
     the context padded as at execution); an epoch is one pass over the training steps.
@@ -123,28 +171,61 @@ def finetune(
         out: the run directory.
 
     Keyword Args:
-        init: a pre-training run directory, or ``"scratch"``.
-        trainable: ``"all"``, ``"head"`` or the number of last blocks to train.
-        episodes: use the first ``N`` demonstrations (``None``: all but the validation share).
-        chunk_size: actions per prediction (default: the model config's, 16).
-        mask_past: modalities hidden at the past steps of the context (see
-            :class:`~rpt_torchrl.models.ActionChunkActor`); ``()`` (RPT): none.
-        model_config: the architecture for ``init="scratch"`` (default :class:`RPTConfig`).
+        method: ``"rpt"``, ``"act"`` or ``"diffusion"`` (:data:`METHODS`). Defaults to ``"rpt"``.
+        init: a pre-training run directory, or ``"scratch"`` (peers: always scratch).
+            Defaults to ``"scratch"``.
+        trainable: ``"all"``, ``"head"`` or the number of last blocks to train (RPT only).
+            Defaults to ``"all"``.
+        episodes: use the first ``N`` demonstrations. Defaults to ``None`` (all but the
+            validation share).
+        chunk_size: actions per prediction. Defaults to ``None`` (the model config's, 16).
+        mask_past: modalities hidden at the past steps of the context (RPT only, see
+            :class:`~rpt_torchrl.models.ActionChunkActor`). Defaults to ``()`` (none).
+        model_config: the architecture for RPT with ``init="scratch"``. Defaults to ``None``
+            (:class:`RPTConfig`'s).
+        peer_config: a peer's :class:`~rpt_torchrl.peers.ACTConfig` / :class:`~rpt_torchrl.peers.DiffusionConfig`.
+            Defaults to ``None`` (its defaults).
         train_config, resume, stop_after, progress: as in :func:`~rpt_torchrl.train.pretrain`.
     """
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is unknown; choose one of {list(METHODS)}.")
+    if method != "rpt":
+        _check_peer_options(method, init=init, trainable=trainable, mask_past=mask_past, model_config=model_config)
+    elif peer_config is not None:
+        raise ValueError("peer_config configures --method act|diffusion; RPT's architecture is model_config.")
     train_config = train_config or TrainConfig()
     data_td, data_info = load_encoded(data)
     train_ids, val_ids = demo_split(data_td, episodes, train_config.val_fraction)
     train_td = select_episodes(data_td, train_ids)
     torch.manual_seed(train_config.seed)
-    actor, origin = build_actor(init, latent_dim=data_td.get(LATENT_KEY).shape[-1],
-                                statistics=input_statistics(train_td), trainable=trainable,
-                                model_config=model_config, chunk_size=chunk_size, mask_past=mask_past)
-    config = actor.config
-    if data_td.get(LATENT_KEY).shape[-2] != len(config.cameras):
-        raise ValueError(f"the data has {data_td.get(LATENT_KEY).shape[-2]} cameras, the model {config.cameras}.")
-    loss = bc_loss(actor)
-    context = config.context_length
+    latent_dim, n_cams = data_td.get(LATENT_KEY).shape[-1], data_td.get(LATENT_KEY).shape[-2]
+    statistics = input_statistics(train_td)
+    extra: dict[str, Any] = {"method": method}
+    if method == "rpt":
+        actor, origin = build_actor(init, latent_dim=latent_dim, statistics=statistics, trainable=trainable,
+                                    model_config=model_config, chunk_size=chunk_size, mask_past=mask_past,
+                                    encoder=data_info["encoder"])
+        config = actor.config
+        if n_cams != len(config.cameras):
+            raise ValueError(f"the data has {n_cams} cameras, the model {config.cameras}.")
+        loss = bc_loss(actor)
+        context = config.context_length
+        identity = {"model_config": config.to_dict(), "train_config": train_config.to_dict(),
+                    "data": data_info["paths"], "init": origin["init"], "trainable": str(trainable),
+                    "episodes": episodes, "chunk_size": actor.chunk_size}
+        if actor.mask_past:  # absent when empty: runs from before the option resume unchanged
+            identity["mask_past"] = list(actor.mask_past)
+        extra.update(model_config=config.to_dict(), mask_past=list(actor.mask_past))
+    else:
+        actor, loss = build_peer(method, latent_dim=latent_dim, n_cams=n_cams,
+                                 chunk_size=chunk_size or RPTConfig().chunk_size, statistics=statistics,
+                                 config=peer_config)
+        origin = {"init": SCRATCH}
+        context = 1  # a peer reads the current step only
+        cameras = (data_info["encoder"] or {}).get("cameras") or list(RPTConfig().cameras[:n_cams])
+        identity = {"method": method, "peer": peer_record(actor), "train_config": train_config.to_dict(),
+                    "data": data_info["paths"], "episodes": episodes}
+        extra.update(peer=peer_record(actor), cameras=list(cameras), context_length=context)
     n = train_td.shape[0]
 
     def sample() -> TensorDictBase:
@@ -152,34 +233,51 @@ def finetune(
                                chunk=actor.chunk_size)
 
     val_windows = episode_windows(data_td, val_ids, context=context, chunk=actor.chunk_size) if len(val_ids) else None
+    held_out = loss if method == "rpt" else bc_loss(actor)
 
     def validate() -> dict[str, float]:
-        return {"bc_loss": mean_loss(loss, val_windows)}
+        if method == "rpt":
+            return {"bc_loss": mean_loss(loss, val_windows)}
+        # A peer's figures are random (ACT's z, diffusion noise): a fixed stream, apart from training's.
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            return {"bc_loss": mean_loss(held_out, val_windows),
+                    "objective": mean_loss(loss, val_windows, loss_key=loss.out_keys[0])}
 
     def plot(history: dict[str, Any], run: pathlib.Path) -> None:
         from rpt_torchrl.viz import plot_curves, smoothed
 
-        series = {"train (BC loss)": smoothed(history["train"])}
+        name = "BC loss" if method == "rpt" else f"{method} objective"
+        series = {f"train ({name})": smoothed(history["train"])}
         if history["val"]:
             series["validation (BC loss)"] = ([v["step"] for v in history["val"]], [v["bc_loss"] for v in history["val"]])
-        plot_curves(series, run / "curves.png", title=f"fine-tuning ({origin['init']}, trainable={trainable})")
+        arm = f"{origin['init']}, trainable={trainable}" if method == "rpt" else method
+        plot_curves(series, run / "curves.png", title=f"fine-tuning ({arm})")
 
     trainable_params = [(name, p) for name, p in actor.named_parameters() if p.requires_grad]
-    identity = {"model_config": config.to_dict(), "train_config": train_config.to_dict(), "data": data_info["paths"],
-                "init": origin["init"], "trainable": str(trainable), "episodes": episodes, "chunk_size": actor.chunk_size}
-    if actor.mask_past:  # absent when empty: runs from before the option resume unchanged
-        identity["mask_past"] = list(actor.mask_past)
     summary = fit(
         kind="finetune", loss_module=loss, named_parameters=trainable_params, sample=sample,
         steps_per_epoch=steps_per_epoch(n, train_config.batch_size), config=train_config, out=out,
         identity=identity, model_state=actor.state_dict, load_model_state=actor.load_state_dict,
-        extra={"model_config": config.to_dict(), "chunk_size": actor.chunk_size, "trainable": trainable,
-               "mask_past": list(actor.mask_past),
-               "init": origin["init"], "data": data_info, "encoder": data_info["encoder"],
+        extra={**extra, "chunk_size": actor.chunk_size, "trainable": trainable, "init": origin["init"],
+               "data": data_info, "encoder": data_info["encoder"],
                "demos": {"train": train_ids.tolist(), "val": val_ids.tolist()}},
         validate=validate if val_windows is not None else None, plot=plot, resume=resume,
         stop_after=stop_after, progress=progress,
     )
-    summary.update(train_episodes=len(train_ids), val_episodes=len(val_ids), init=origin["init"],
+    summary.update(method=method, train_episodes=len(train_ids), val_episodes=len(val_ids), init=origin["init"],
                    trainable=str(trainable), trainable_parameters=sum(p.numel() for _, p in trainable_params))
     return summary
+
+
+def _check_peer_options(method: str, *, init, trainable, mask_past, model_config) -> None:
+    """A peer trains from scratch, whole, on the current step: RPT-only options are refused."""
+    if str(init) != SCRATCH:
+        raise ValueError(f"--init {init}: method={method!r} trains from scratch (pre-training is RPT's); "
+                         "drop --init or pass --init scratch.")
+    if str(trainable) != "all":
+        raise ValueError(f"--trainable {trainable}: method={method!r} trains every parameter; drop --trainable.")
+    if tuple(mask_past):
+        raise ValueError(f"--mask-past: method={method!r} reads the current step only; drop --mask-past.")
+    if model_config is not None:
+        raise ValueError(f"--config sets RPT's architecture; method={method!r} takes its own (peer_config).")

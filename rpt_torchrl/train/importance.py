@@ -104,7 +104,7 @@ def run_importance(run: str | os.PathLike, *, seed: int = 0) -> dict[str, Any]:
         ``{"run", "val_episodes", "num_windows", "loss": {input: BC loss}}``.
     """
     from rpt_torchrl.train.finetune import bc_loss, load_actor
-    from rpt_torchrl.train.pretrain import load_encoded
+    from rpt_torchrl.data.encoded import load_encoded
     from rpt_torchrl.train.windows import episode_windows
 
     actor, payload = load_actor(run)

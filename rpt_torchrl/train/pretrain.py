@@ -11,10 +11,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from rpt_torchrl.data import DatasetError, load_dataset
-from rpt_torchrl.keys import ACTION_KEY, EPISODE_KEY, LATENT_KEY, STATE_KEY
+from rpt_torchrl.data.encoded import input_statistics, load_encoded
+from rpt_torchrl.keys import EPISODE_KEY, LATENT_KEY
 from rpt_torchrl.models import MaskedSensorimotorModel, RPTConfig, SensorimotorTransformer
-from rpt_torchrl.models.normalization import flat_statistics
 from rpt_torchrl.objectives import MaskedPredictionLoss
 from rpt_torchrl.train.checkpoint import load_checkpoint
 from rpt_torchrl.train.distributed import DistInfo, init_distributed, unwrap, wrap_ddp
@@ -32,39 +31,6 @@ log = logging.getLogger(__name__)
 
 VALIDATION_MASK_SEED = 1234
 """Validation masks are drawn from this seed every time, so epochs compare on the same masks."""
-
-
-def load_encoded(paths: str | os.PathLike | Sequence[str | os.PathLike], *,
-                 extra_keys: Sequence = ()) -> tuple[TensorDictBase, dict[str, Any]]:
-    """Latents, states, actions and episode ids of encoded datasets (in memory), and their metadata.
-
-    ``extra_keys`` adds entries (e.g. ``("next", "reward")`` for offline RL).
-
-    Raises:
-        DatasetError: if a dataset has no latents, or the datasets were encoded by different encoders.
-    """
-    single = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
-    for path in single:
-        if LATENT_KEY not in load_dataset(path).storage[:].keys(True, True):
-            raise DatasetError(f"{path} holds no {LATENT_KEY} entry: encode it first with "
-                               "`rpt-torchrl encode --data DIR --encoder ENCODER --out DIR_ENCODED`.")
-    dataset = load_dataset(paths, keys=[LATENT_KEY, STATE_KEY, ACTION_KEY, EPISODE_KEY, *extra_keys])
-    metas = dataset.metadata.get("sources", [dataset.metadata])
-    data = dataset.storage[:]
-    encoders = [m.get("encoder") for m in metas]
-    if any(e != encoders[0] for e in encoders):
-        raise DatasetError(f"datasets {paths} were encoded by different encoders: encode them all with one encoder.")
-    data = data.to_tensordict()
-    info = {"paths": [str(pathlib.Path(p).resolve()) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)],
-            "tasks": [m.get("task") for m in metas], "encoder": encoders[0],
-            "num_episodes": int(torch.unique(data.get(EPISODE_KEY)).numel()), "num_steps": data.shape[0]}
-    return data, info
-
-
-def input_statistics(data: TensorDictBase) -> dict[str, dict[str, torch.Tensor]]:
-    """Per-dimension mean/std of latents (over cameras too), states and actions."""
-    return {"latent": flat_statistics(data.get(LATENT_KEY)), "state": flat_statistics(data.get(STATE_KEY)),
-            "action": flat_statistics(data.get(ACTION_KEY))}
 
 
 def build_model(config: RPTConfig, statistics: dict | None = None) -> MaskedSensorimotorModel:
@@ -98,14 +64,15 @@ def masked_validation(loss: MaskedPredictionLoss, windows: TensorDictBase, *, ba
     for start in range(0, windows.shape[0], batch_size):
         batch = windows[start:start + batch_size].clone()
         batch.set(model.mask_key, model.sample_mask(batch.shape[0], batch.shape[1], batch.device, generator=generator))
-        out = loss(batch)
+        batch = model(batch)  # a clone of the windows: the model may write its outputs into it
+        out = loss.score(batch)
         # Baseline: predict the training mean, i.e. the standardized mean inputs, everywhere.
         mean_inputs = tokenizer.normalize(tokenizer.latent_norm.mean.expand_as(batch.get(model.in_keys[0])),
                                           tokenizer.state_norm.mean.expand_as(batch.get(model.in_keys[1])),
                                           tokenizer.action_norm.mean.expand_as(batch.get(model.in_keys[2])))
         for key, value in zip(model.prediction_keys, mean_inputs):
             batch.set(key, value)
-        base = loss(batch)
+        base = loss.score(batch)
         weight = batch.shape[0]
         for name, value in [("masked_loss", out["total"]), ("mean_baseline", base["total"]),
                             *[(f"mse_{m}", out[f"mse_{m}"]) for m in model.config.modalities]]:

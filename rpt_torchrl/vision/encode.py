@@ -3,8 +3,9 @@
 The output is an ordinary dataset directory (``load_dataset`` opens it) whose rows carry
 ``("observation", "latent")`` float32 ``[n_cams, D]`` (by default instead of the pixels),
 computed by :class:`~rpt_torchrl.vision.LatentVisionTransform` itself. It is built in a
-temporary folder beside ``dst`` (``meta.json`` last) and renamed into place, so ``dst``
-either does not exist or is complete. ``meta.json`` is the source's, plus ``"encoder"``
+temporary folder beside ``dst`` (``meta.json`` last) and renamed into place
+(:func:`~rpt_torchrl.atomic.atomic_directory`), so ``dst`` either does not exist or is
+complete. ``meta.json`` is the source's, plus ``"encoder"``
 (the encoder's identity and the camera order), ``"latent_dim"``, ``statistics["latent"]``
 (per dimension, over all cameras) and ``"source"``.
 """
@@ -12,17 +13,17 @@ either does not exist or is complete. ``meta.json`` is the source's, plus ``"enc
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import os
 import pathlib
-import shutil
-import tempfile
 from typing import Any
 
 from tensordict import TensorDict
 
-from rpt_torchrl.data.format import META_FILE, DatasetError, read_meta, statistics, write_json_atomic
+from rpt_torchrl.atomic import atomic_directory, write_json_atomic
+from rpt_torchrl.data.format import META_FILE, read_meta, statistics
+from rpt_torchrl.errors import DatasetError
+from rpt_torchrl.identity import same_identity
 from rpt_torchrl.keys import LATENT_KEY, image_key
 from rpt_torchrl.vision.checkpoint import load_encoder
 from rpt_torchrl.vision.transform import LatentVisionTransform
@@ -34,10 +35,7 @@ _IDENTITY_FIELDS = ("kind", "sha256", "arch", "pool", "image_size", "mean", "std
 
 
 def _same_encoding(meta: dict[str, Any], identity: dict[str, Any], source: str, keep_images: bool) -> bool:
-    recorded = meta.get("encoder") or {}
-    same = all(
-        json.loads(json.dumps(recorded.get(f))) == json.loads(json.dumps(identity.get(f))) for f in _IDENTITY_FIELDS
-    )
+    same = same_identity(meta.get("encoder") or {}, identity, fields=_IDENTITY_FIELDS)
     return same and meta.get("source") == source and meta.get("images_kept") == keep_images
 
 
@@ -113,9 +111,7 @@ def encode_dataset(
     keys = [image_key(c) for c in cameras]
     transform = LatentVisionTransform(encoder, keys, LATENT_KEY, mean=identity["mean"], std=identity["std"],
                                       del_keys=not keep_images)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(dir=dst.parent, prefix=f".{dst.name}.encoding-"))
-    try:
+    with atomic_directory(dst) as tmp:
         template = transform(data[:1].to_tensordict())[0]
         out = template.expand(n).memmap_like(tmp / "data-0")
         bar = tqdm(total=n, disable=not progress, desc="encode", unit="step")
@@ -142,12 +138,8 @@ def encode_dataset(
         if not keep_images:
             meta["image_keys_removed"] = [list(k) for k in keys]
         write_json_atomic(tmp / META_FILE, meta)
-        if dst.exists():  # created meanwhile by a concurrent run
+        if dst.exists():  # created meanwhile by a concurrent run: atomic_directory would replace it
             raise DatasetError(f"{dst} appeared while encoding; refusing to overwrite it.")
-        os.replace(tmp, dst)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     logger.info("encoded %d steps of %s into %s (%d cameras x %d)", n, src, dst, len(cameras), dim)
     return meta
 

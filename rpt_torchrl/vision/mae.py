@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import os
 import pathlib
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from rpt_torchrl.atomic import save_figure_atomic
 from rpt_torchrl.keys import image_key
 from rpt_torchrl.vision.checkpoint import IMAGENET_MEAN, IMAGENET_STD, save_encoder
 from rpt_torchrl.models.transformer import Block
@@ -211,6 +211,32 @@ class MAEConfig:
             raise ValueError(f"mask_ratio must be in (0, 1); got {self.mask_ratio}.")
         if self.pool not in POOLS:
             raise ValueError(f"pool={self.pool!r} is unknown; allowed: {list(POOLS)}.")
+        if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
+            raise ValueError(f"warmup_steps={self.warmup_steps} must be in [0, steps={self.steps}] (or None: 5% of steps).")
+        if self.save_every is not None and self.save_every < 1:
+            raise ValueError(f"save_every must be >= 1 or None (the end only); got {self.save_every}.")
+
+    @property
+    def warmup(self) -> int:
+        """The warm-up length in steps (``warmup_steps``, or 5% of ``steps``)."""
+        return self.warmup_steps if self.warmup_steps is not None else max(1, self.steps // 20)
+
+    def train_config(self, *, logger: str = "none"):
+        """The shared loop's :class:`~rpt_torchrl.train.TrainConfig` for this run: one epoch of
+        ``steps``, AdamW with MAE's ``betas=(0.9, 0.95)``, warm-up then cosine, gradients clipped at 1.
+
+        Keyword Args:
+            logger: the run directory's logger. Defaults to ``"none"``.
+
+        Examples:
+            >>> MAEConfig(steps=100, warmup_steps=10).train_config().warmup_epochs
+            0.1
+        """
+        from rpt_torchrl.train.loop import TrainConfig
+
+        return TrainConfig(epochs=1, batch_size=self.batch_size, lr=self.lr, weight_decay=self.weight_decay,
+                           warmup_epochs=self.warmup / self.steps, grad_clip=1.0, val_fraction=0.0, seed=self.seed,
+                           logger=logger, betas=(0.9, 0.95))
 
     def build_encoder(self) -> ViTEncoder:
         """A freshly initialised encoder of this config's shape (seeded by ``seed``)."""
@@ -219,19 +245,6 @@ class MAEConfig:
         if self.depth is None or self.depth == base.arch.depth:
             return base
         return ViTEncoder.from_arch(dataclasses.replace(base.arch, depth=self.depth), pool=self.pool)
-
-
-def lr_at(step: int, *, steps: int, warmup: int, lr: float) -> float:
-    """Linear warmup to ``lr`` over ``warmup`` steps, then cosine decay to 0 at ``steps``.
-
-    Examples:
-        >>> [round(lr_at(s, steps=10, warmup=2, lr=1.0), 3) for s in (0, 1, 2, 6, 10)]
-        [0.5, 1.0, 1.0, 0.5, 0.0]
-    """
-    if step < warmup:
-        return lr * (step + 1) / warmup
-    progress = (step - warmup) / max(1, steps - warmup)
-    return lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
 class FrameSampler:
@@ -308,7 +321,7 @@ def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def save_loss_curve(losses: Sequence[float], path: str | os.PathLike, *, title: str = "MAE loss") -> pathlib.Path:
-    """A PNG of a loss curve (raw and smoothed), written with matplotlib's Agg backend."""
+    """A PNG of a loss curve (raw and smoothed), written atomically with matplotlib's Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -328,8 +341,10 @@ def save_loss_curve(losses: Sequence[float], path: str | os.PathLike, *, title: 
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -344,6 +359,33 @@ def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], second
     }
 
 
+class MAELoss(nn.Module):
+    """MAE as a loss of the shared training loop: ``{"loss_mae": masked-patch MSE}`` of a batch's images.
+
+    Args:
+        mae: the masked autoencoder.
+
+    Keyword Args:
+        generator: draws the masks. Defaults to ``None`` (torch's global generator).
+        in_key: the batch entry holding normalized images ``[B, 3, H, W]``. Defaults to ``"pixels"``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> enc = ViTEncoder(embed_dim=64, depth=1, num_heads=4, image_size=32, patch_size=8)
+        >>> loss = MAELoss(MAE(enc, decoder_dim=32, decoder_depth=1, decoder_heads=4))
+        >>> list(loss(TensorDict({"pixels": torch.randn(2, 3, 32, 32)}, [2])).keys())
+        ['loss_mae']
+    """
+
+    def __init__(self, mae: MAE, *, generator: torch.Generator | None = None, in_key: str = "pixels") -> None:
+        super().__init__()
+        self.mae, self.generator, self.in_key = mae, generator, in_key
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        loss, _, _ = self.mae(batch.get(self.in_key), generator=self.generator)
+        return TensorDict({"loss_mae": loss}, [])
+
+
 def pretrain_mae(
     paths: Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -351,13 +393,17 @@ def pretrain_mae(
     *,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    run_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    stop_after: int | None = None,
 ) -> dict[str, Any]:
     """Pre-trains an encoder with MAE on the frames of ``paths``; writes it to ``out``.
 
     Writes ``out`` (our encoder file, atomically, loadable with
     :func:`~rpt_torchrl.vision.load_encoder`) and ``out`` with suffix ``.loss.png``
     (the loss curve). The encoder file's ``source`` records the datasets, the config, the
-    loss curve and the run time.
+    loss curve and the run time. Training runs through the project's one loop
+    (:func:`~rpt_torchrl.train.fit`'s :class:`~rpt_torchrl.train.Trainer`).
 
     Args:
         paths: dataset directories with camera images.
@@ -365,15 +411,22 @@ def pretrain_mae(
         config: the hyper-parameters (``None``: :class:`MAEConfig` defaults).
 
     Keyword Args:
-        progress: show a tqdm bar.
-        callback: called as ``callback(step, loss)`` after each step.
+        progress: show a tqdm bar. Defaults to ``True``.
+        callback: called as ``callback(step, loss)`` after each step. Defaults to ``None``.
+        run_dir: a run directory for checkpoints (every ``save_every`` steps and at the end),
+            so that ``resume`` continues exactly. Defaults to ``None``: no checkpoint.
+        resume: continue the run in ``run_dir``. Defaults to ``False``.
+        stop_after: stop after this many steps of this call (then ``resume``). Defaults to ``None``.
 
     Returns:
-        A summary: ``out``, ``loss_png``, ``losses``, ``seconds``, ``frames``.
+        A summary: ``out``, ``loss_png``, ``losses``, ``seconds``, ``frames``, ``finished``.
     """
-    from tqdm.auto import tqdm
+    from rpt_torchrl.train.loop import Trainer, Update
 
     config = config or MAEConfig()
+    paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    if resume and run_dir is None:
+        raise ValueError("resume=True needs the run directory the checkpoints are in: pass run_dir=.")
     if config.threads:
         torch.set_num_threads(config.threads)
     out = pathlib.Path(out)
@@ -382,43 +435,49 @@ def pretrain_mae(
     encoder = config.build_encoder()
     model = MAE(encoder, decoder_dim=config.decoder_dim, decoder_depth=config.decoder_depth,
                 decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio, norm_pix_loss=config.norm_pix_loss)
-    decay = [p for n, p in model.named_parameters() if p.requires_grad and p.ndim >= 2 and "token" not in n]
-    no_decay = [p for n, p in model.named_parameters() if p.requires_grad and (p.ndim < 2 or "token" in n)]
-    optimizer = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=config.lr, betas=(0.9, 0.95),
-    )
-    warmup = config.warmup_steps if config.warmup_steps is not None else max(1, config.steps // 20)
     logger.info("MAE: %s on %d frames from %s, %d steps of %d", encoder.extra_repr(), len(frames),
                 [str(p) for p in paths], config.steps, config.batch_size)
-    losses: list[float] = []
-    start = time.perf_counter()
-    model.train()
-    bar = tqdm(range(config.steps), disable=not progress, desc="pretrain-vision", unit="step")
-    for step in bar:
-        for group in optimizer.param_groups:
-            group["lr"] = lr_at(step, steps=config.steps, warmup=warmup, lr=config.lr)
+
+    def sample() -> TensorDict:
         images = _resize(normalize_frames(frames.sample(config.batch_size)), config.image_size)
-        loss, _, _ = model(images, generator=generator)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
-        losses.append(loss.detach().item())
-        bar.set_postfix(loss=f"{losses[-1]:.4f}")
+        return TensorDict({"pixels": images}, [config.batch_size])
+
+    def losses() -> list[float]:
+        return [loss for _, loss in trainer.history["train"]]
+
+    def on_step(done: int, _: Any) -> None:
         if callback is not None:
-            callback(step, losses[-1])
-        if config.save_every and (step + 1) % config.save_every == 0 and step + 1 < config.steps:
-            save_encoder(out, encoder, source=_source(frames, config, losses, time.perf_counter() - start))
-            logger.info("MAE: step %d, loss %.4f; wrote %s", step + 1, losses[-1], out)
-    bar.close()
-    seconds = time.perf_counter() - start
+            callback(done - 1, trainer.history["train"][-1][1])
+        if config.save_every and done % config.save_every == 0 and done < config.steps:
+            save_encoder(out, encoder, source=_source(frames, config, losses(), trainer.elapsed))
+            logger.info("MAE: step %d, loss %.4f; wrote %s", done, trainer.history["train"][-1][1], out)
+
+    def load_state(state: dict[str, Any]) -> None:
+        model.load_state_dict(state["model"])
+        generator.set_state(state["generator"])  # frames and masks continue where they stopped
+
+    # threads and save_every change how the run goes, not what it computes.
+    settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("threads", "save_every")}
+    trainer = Trainer(
+        kind="mae", loss_module=MAELoss(model, generator=generator), sample=sample, steps_per_epoch=config.steps,
+        config=config.train_config(logger="none" if run_dir is None else "csv"),
+        updates=[Update(model.named_parameters())], out=run_dir,
+        identity={"mae_config": settings, "data": [str(pathlib.Path(p).resolve()) for p in paths]},
+        model_state=lambda: {"model": model.state_dict(), "generator": generator.get_state()},
+        load_model_state=load_state, extra={"encoder_file": str(out)}, on_step=on_step,
+        checkpoint_every=config.save_every, progress=progress,
+    )
+    trainer.restore(resume)
+    summary = trainer.run(stop_after=stop_after)
+    seconds = trainer.elapsed
+    curve = losses()
     save_encoder(out, encoder.eval(), mean=IMAGENET_MEAN, std=IMAGENET_STD,
-                 source=_source(frames, config, losses, seconds))
-    png = save_loss_curve(losses, out.with_suffix(".loss.png"),
+                 source=_source(frames, config, curve, seconds))
+    png = save_loss_curve(curve, out.with_suffix(".loss.png"),
                           title=f"MAE {config.arch} depth {encoder.arch.depth}, {config.image_size}px/{config.patch_size}, batch {config.batch_size}")
-    logger.info("MAE: loss %.4f -> %.4f in %.0f s; wrote %s and %s", losses[0], losses[-1], seconds, out, png)
-    return {"out": out, "loss_png": png, "losses": losses, "seconds": seconds, "frames": len(frames)}
+    logger.info("MAE: loss %.4f -> %.4f in %.0f s; wrote %s and %s", curve[0], curve[-1], seconds, out, png)
+    return {"out": out, "loss_png": png, "losses": curve, "seconds": seconds, "frames": len(frames),
+            "finished": summary["finished"]}
 
 
-__all__ = ["MAE", "MAEConfig", "FrameSampler", "normalize_frames", "pretrain_mae", "lr_at", "save_loss_curve"]
+__all__ = ["MAE", "MAEConfig", "MAELoss", "FrameSampler", "normalize_frames", "pretrain_mae", "save_loss_curve"]

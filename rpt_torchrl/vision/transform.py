@@ -3,7 +3,7 @@
 A TorchRL :class:`~torchrl.envs.transforms.Compose` recipe in the manner of ``VIPTransform``
 and ``VC1Transform``, with the cameras kept apart (RPT reads one token per camera):
 
-    stack the cameras  [*, n_cams, H, W, 3] uint8      (_StackCameras, into ``out_key``)
+    stack the cameras  [*, n_cams, H, W, 3] uint8      (TorchRL's Stack, into ``out_key``)
     ToTensorImage      [*, n_cams, 3, H, W] in [0, 1]
     resize             [*, n_cams, 3, S, S]            (a no-op when already S = encoder size)
     ObservationNorm    (x - mean) / std
@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data.tensor_specs import Bounded, Composite, ContinuousBox, TensorSpec, Unbounded
-from torchrl.envs.transforms import Compose, ObservationNorm, ToTensorImage, Transform
+from torchrl.data.tensor_specs import Composite, ContinuousBox, TensorSpec, Unbounded
+from torchrl.envs.transforms import Compose, ObservationNorm, Stack, ToTensorImage, Transform
 from torchrl.envs.transforms._base import _apply_to_composite
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 
@@ -35,76 +35,6 @@ class _EnvPathMixin:
         with _set_missing_tolerance(self, True):
             tensordict_reset = self._call(tensordict_reset)
         return tensordict_reset
-
-
-class _StackCameras(_EnvPathMixin, Transform):
-    """Stacks per-camera frames ``[*, H, W, C]`` into one ``[*, n_cams, H, W, C]`` entry."""
-
-    def __init__(self, in_keys: Sequence[NestedKey], out_key: NestedKey, *, del_keys: bool) -> None:
-        super().__init__(in_keys=list(in_keys), out_keys=[out_key])
-        self.del_keys = del_keys
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        values = [next_tensordict.get(key, None) for key in self.in_keys]
-        if any(v is None for v in values):
-            if self.missing_tolerance and all(v is None for v in values):
-                return next_tensordict
-            missing = [k for k, v in zip(self.in_keys, values) if v is None]
-            raise KeyError(f"LatentVisionTransform: camera entries {missing} are missing from {next_tensordict}.")
-        next_tensordict.set(self.out_keys[0], torch.stack(values, dim=-4))
-        if self.del_keys:
-            next_tensordict.exclude(*self.in_keys, inplace=True)
-            for parent in self._parents():
-                sub = next_tensordict.get(parent, None)
-                if isinstance(sub, TensorDictBase) and sub.is_empty():
-                    next_tensordict.exclude(parent, inplace=True)
-        return next_tensordict
-
-    def _parents(self) -> list[tuple]:
-        """Nested folders of the image keys (e.g. ``("observation", "image")``), deepest first."""
-        parents = {tuple(k[:i]) for k in self.in_keys if isinstance(k, tuple) for i in range(1, len(k))}
-        return sorted(parents, key=len, reverse=True)
-
-    forward = _call
-
-    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
-        if not isinstance(observation_spec, Composite):
-            raise ValueError("LatentVisionTransform needs a Composite observation spec.")
-        missing = [k for k in self.in_keys if k not in observation_spec.keys(True, True)]
-        if missing:
-            raise ValueError(
-                f"LatentVisionTransform: the env has no observation {missing}; its observations are "
-                f"{list(observation_spec.keys(True, True))}. Pass in_keys of the cameras it renders."
-            )
-        first = observation_spec[self.in_keys[0]]
-        shape = first.shape
-        for key in self.in_keys[1:]:
-            if observation_spec[key].shape != shape or observation_spec[key].dtype != first.dtype:
-                raise ValueError(
-                    f"LatentVisionTransform: cameras differ in shape or dtype ({key}: {observation_spec[key].shape} "
-                    f"vs {self.in_keys[0]}: {shape}); render them at one image size."
-                )
-        n = len(self.in_keys)
-        stacked_shape = torch.Size([*shape[:-3], n, *shape[-3:]])
-        space = first.space
-        if isinstance(space, ContinuousBox):
-            spec = Bounded(
-                low=torch.stack([space.low] * n, dim=-4),
-                high=torch.stack([space.high] * n, dim=-4),
-                shape=stacked_shape,
-                dtype=first.dtype,
-                device=first.device,
-            )
-        else:
-            spec = Unbounded(shape=stacked_shape, dtype=first.dtype, device=first.device)
-        observation_spec[self.out_keys[0]] = spec
-        if self.del_keys:
-            for key in self.in_keys:
-                del observation_spec[key]
-            for parent in self._parents():
-                if parent in observation_spec.keys(True) and not len(observation_spec[parent].keys()):
-                    del observation_spec[parent]
-        return observation_spec
 
 
 class _ResizeImages(_EnvPathMixin, Transform):
@@ -246,7 +176,7 @@ class LatentVisionTransform(Compose):
         if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
             raise ValueError(f"mean and std must be 3 per-channel values, std > 0; got mean={mean}, std={std}.")
         transforms = [
-            _StackCameras(in_keys, out_key, del_keys=del_keys),
+            Stack(in_keys, out_key, dim=-4, del_keys=del_keys),
             ToTensorImage(in_keys=[out_key]),
             _ResizeImages(size, in_keys=[out_key]),
             ObservationNorm(
@@ -270,13 +200,59 @@ class LatentVisionTransform(Compose):
         if isinstance(frames, torch.Tensor) and frames.device != norm.loc.device:
             self.to(frames.device)  # normalization buffers and encoder go where the data is
 
+    def _has_frames(self, tensordict: TensorDictBase, *, all_missing_ok: bool = False) -> bool:
+        """Whether every camera is there; else a one-line KeyError names the missing ones (all missing may be ok)."""
+        missing = [k for k in self.image_keys if tensordict.get(k, None) is None]
+        if not missing:
+            return True
+        if all_missing_ok and len(missing) == len(self.image_keys):
+            return False
+        raise KeyError(f"LatentVisionTransform: camera entries {missing} are missing (the tensordict holds "
+                       f"{list(tensordict.keys(True, True))}); pass in_keys of the cameras it holds.")
+
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._has_frames(next_tensordict)
         self._follow_device(next_tensordict)
         return super()._call(next_tensordict)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._has_frames(tensordict)
         self._follow_device(tensordict)
         return super().forward(tensordict)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._has_frames(next_tensordict)
+        return super()._step(tensordict, next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if not self._has_frames(tensordict_reset, all_missing_ok=True):
+            return tensordict_reset  # a reset without frames: nothing to encode (Stack would fail on no input)
+        return super()._reset(tensordict, tensordict_reset)
+
+    def _check_cameras(self, observation_spec: TensorSpec) -> None:
+        """Stack stacks whichever in_keys it finds; refuse missing or mismatched cameras instead."""
+        if not isinstance(observation_spec, Composite):
+            raise ValueError("LatentVisionTransform needs a Composite observation spec.")
+        keys = list(observation_spec.keys(True, True))
+        missing = [k for k in self.image_keys if k not in keys]
+        if missing:
+            raise ValueError(f"LatentVisionTransform: the env has no observation {missing}; its observations are "
+                             f"{keys}. Pass in_keys of the cameras it renders.")
+        first = observation_spec[self.image_keys[0]]
+        for key in self.image_keys[1:]:
+            if observation_spec[key].shape != first.shape or observation_spec[key].dtype != first.dtype:
+                raise ValueError(
+                    f"LatentVisionTransform: cameras differ in shape or dtype ({key}: {observation_spec[key].shape} "
+                    f"vs {self.image_keys[0]}: {first.shape}); render them at one image size."
+                )
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        self._check_cameras(observation_spec)
+        return super().transform_observation_spec(observation_spec)
+
+    def transform_output_spec(self, output_spec: TensorSpec) -> TensorSpec:
+        self._check_cameras(output_spec["full_observation_spec"])
+        return super().transform_output_spec(output_spec)
 
     @property
     def encoder(self) -> ViTEncoder:
