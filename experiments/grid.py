@@ -24,9 +24,10 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
+from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from rpt_torchrl.evaluate import EVAL_SEED
 from rpt_torchrl.pipeline import TASK_SEEDS
 
@@ -65,12 +66,30 @@ class Job:
 
 
 def experiment_parser(doc: str | None, *, name: str, task: str = "pick") -> argparse.ArgumentParser:
-    """An experiment script's parser: its docstring as help, the shared options, ``--task``."""
+    """An experiment script's parser: its docstring as help, the shared options, ``--task`` (one of ``TASKS``)."""
+    from rpt_torchrl.envs import TASKS
+
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     common_arguments(parser, name=name)
-    parser.add_argument("--task", default=task, choices=["pick", "bin_pick", "stack", "destack"],
-                        help="the fine-tuning and evaluation task")
+    parser.add_argument("--task", default=task, choices=list(TASKS), help="the fine-tuning and evaluation task")
     return parser
+
+
+def run_script(main: Callable[[], Any]) -> int:
+    """An experiment script's exit code: 0, or 1 after a one-line message when ``main`` raises ``ValueError``.
+
+    Examples:
+        >>> def main():
+        ...     raise ValueError("--base runs/x has no finished pipeline run")
+        >>> run_script(main)
+        1
+    """
+    try:
+        main()
+    except ValueError as err:
+        print(f"{pathlib.Path(sys.argv[0]).name}: error: {err}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
@@ -202,7 +221,6 @@ def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[J
     jobs = [*prep, *(job for job, _ in points)]
     missing = [job.name for job, row in points if row is None]
     rows = [row for _, row in points if row is not None]
-    from rpt_torchrl.data.format import write_json_atomic
     from rpt_torchrl.pipeline import machine_description
 
     results.mkdir(parents=True, exist_ok=True)
@@ -223,7 +241,7 @@ def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[J
               "with the demonstrations' seeds).", "", "<details><summary>every command</summary>", "", "```bash"]
     lines += [step.command for job in jobs for step in job.steps]
     lines += ["```", "</details>", ""]
-    (results / "table.md").write_text("\n".join(lines))
+    write_text_atomic(results / "table.md", "\n".join(lines))
     write_json_atomic(results / "table.json", {"title": title, "command": shlex.join(argv),
                                                "machine": machine_description(), "rows": rows,
                                                "not_measured": missing})
@@ -245,8 +263,9 @@ def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[
     names = list(series)
     for k, (label, (xs, rows)) in enumerate(series.items()):
         rates = [r["success_rate"] for r in rows]
-        low = [r["success_rate"] - r["ci95"][0] for r in rows]
-        high = [r["ci95"][1] - r["success_rate"] for r in rows]
+        # clamped: an interval's end can miss the rate by a rounding error (1e-17 above 0%)
+        low = [max(0.0, r["success_rate"] - r["ci95"][0]) for r in rows]
+        high = [max(0.0, r["ci95"][1] - r["success_rate"]) for r in rows]
         positions = [i + 0.12 * (k - (len(names) - 1) / 2) for i in range(len(xs))] if categorical else xs
         ax.errorbar(positions, rates, yerr=[low, high], marker="o", capsize=3, label=label,
                     linestyle="none" if categorical else "-")
@@ -260,8 +279,10 @@ def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[
     if len(names) > 1:
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        save_figure_atomic(fig, path, dpi=120)
+    finally:
+        plt.close(fig)
 
 
 def resolve_defaults(args: argparse.Namespace) -> dict[str, pathlib.Path]:
@@ -289,13 +310,17 @@ def policy_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def base_paths(base: str | os.PathLike) -> dict[str, pathlib.Path]:
-    """The pipeline run's pieces; raises naming what is missing and how to make it."""
+    """The pipeline run's pieces.
+
+    Raises:
+        ValueError: ``base`` is no finished pipeline run; the message says how to make one.
+    """
     base = pathlib.Path(base)
     paths = {"base": base, "encoder": base / "vision" / "encoder.pt", "pretrain": base / "pretrain",
              "encoded": base / "encoded", "data": base / "data"}
     if not (paths["pretrain"] / "summary.json").exists() or not (paths["encoded"] / "pick" / "meta.json").exists():
-        sys.exit(f"--base {base} has no finished pipeline run: run `rpt-torchrl pipeline --preset small "
-                 f"--out {base}` first (or pass --base to one).")
+        raise ValueError(f"--base {base} has no finished pipeline run: run `rpt-torchrl pipeline --preset small "
+                         f"--out {base}` first (or pass --base to one).")
     return paths
 
 

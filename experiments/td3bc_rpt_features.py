@@ -20,12 +20,14 @@ import time
 import torch
 
 from rpt_torchrl.agents import AGENT_OBS_KEY, ObservationFeatures, env_policy, make_td3bc, offline_transitions, train_td3bc
-from rpt_torchrl.data.format import write_json_atomic
+from rpt_torchrl.atomic import write_json_atomic
+from rpt_torchrl.envs import TASKS
 from rpt_torchrl.evaluate import EVAL_SEED, run_episodes, wilson_interval
 from rpt_torchrl.models import SensorimotorFeatures
 from rpt_torchrl.policy import batched_policy_env
 from rpt_torchrl.train.finetune import demo_split
-from rpt_torchrl.train.pretrain import load_encoded, load_pretrained
+from rpt_torchrl.data.encoded import load_encoded
+from rpt_torchrl.train.pretrain import load_pretrained
 from rpt_torchrl.vision import load_encoder
 
 
@@ -33,7 +35,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", required=True, help="an encoded dataset (with ('next', 'reward'))")
     parser.add_argument("--pretrain", required=True, help="an rpt-torchrl pretrain run")
-    parser.add_argument("--task", default="pick")
+    parser.add_argument("--task", default="pick", choices=list(TASKS), help="the evaluation task")
     parser.add_argument("--episodes", type=int, default=100, help="demonstrations used")
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--eval-episodes", type=int, default=50)

@@ -1,10 +1,101 @@
-"""The ``rpt-torchrl`` command: one subcommand per stage of the pipeline."""
+"""The rpt-torchrl command line: one subcommand per stage of the pipeline.
+
+Building the parser imports nothing heavy: each subcommand declares its options only when it
+is used (:class:`_Subcommand`), because their defaults and choices come from the library
+(``TrainConfig``, ``MAEConfig``, ``CollectConfig``, ``TASKS``, ...), whose modules import torch
+and MuJoCo. ``rpt-torchrl --help`` therefore answers at once.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import sys
 import time
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from rpt_torchrl.errors import CheckpointError, DatasetError, SettingsMismatchError
+
+DESCRIPTION = ("The rpt-torchrl command: one subcommand per stage of RPT (collect, vision pre-training, "
+               "encode, pre-train, fine-tune, evaluate), or the whole pipeline at once. "
+               "`rpt-torchrl COMMAND --help` lists a command's options and their defaults.")
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends ``(default: ...)`` to each option's help, unless it is required or its help states its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.required or "default:" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+class _Subcommand(argparse.ArgumentParser):
+    """A subcommand's parser that declares its options the first time it parses or prints help.
+
+    Keyword Args:
+        add_options: called once with this parser to add its options. Defaults to ``None``
+            (nothing to add).
+
+    Examples:
+        >>> declare = lambda p: p.add_argument("--n", type=int, default=3, help="how many")
+        >>> sub = _Subcommand(prog="demo", add_options=declare)
+        >>> sub.parse_args([]).n
+        3
+    """
+
+    def __init__(self, *args: Any, add_options: Callable[[argparse.ArgumentParser], None] | None = None,
+                 **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self._add_options = add_options
+
+    def declare_options(self) -> _Subcommand:
+        """Adds the options if that has not happened yet; returns this parser."""
+        if self._add_options is not None:
+            add_options, self._add_options = self._add_options, None
+            add_options(self)
+        return self
+
+    def parse_known_args(self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None):
+        self.declare_options()
+        return super().parse_known_args(args, namespace)
+
+    def format_usage(self) -> str:
+        self.declare_options()
+        return super().format_usage()
+
+    def format_help(self) -> str:
+        self.declare_options()
+        return super().format_help()
+
+
+def _keyword_defaults(function: Callable[..., Any]) -> dict[str, Any]:
+    """``{name: default}`` of a function's parameters that have one (the CLI shows and uses these)."""
+    return {name: p.default for name, p in inspect.signature(function).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+def _field_defaults(config_class: type) -> dict[str, Any]:
+    """``{name: default}`` of a dataclass's fields that have one (``default_factory`` called)."""
+    out = {}
+    for field in dataclasses.fields(config_class):
+        if field.default is not dataclasses.MISSING:
+            out[field.name] = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            out[field.name] = field.default_factory()
+    return out
+
+
+def _task_names() -> list[str]:
+    """The task names of :data:`rpt_torchrl.envs.TASKS` (importing it loads MuJoCo: call it lazily)."""
+    from rpt_torchrl.envs import TASKS
+
+    return list(TASKS)
 
 
 def _cameras(text: str) -> tuple[str, ...]:
@@ -36,6 +127,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     import shlex
 
     from rpt_torchrl.data import CollectConfig, collect
+    from rpt_torchrl.data.collect import CollectionInterrupted
     from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise
 
     config = CollectConfig(
@@ -50,7 +142,11 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         noise=ExpertNoise() if args.no_noise else DEFAULT_NOISE.scaled(args.noise_scale),
     )
     command = "rpt-torchrl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.record_command else None
-    meta = collect(config, args.out, command=command, progress=not args.quiet)
+    try:
+        meta = collect(config, args.out, command=command, progress=not args.quiet)
+    except CollectionInterrupted as err:  # Ctrl-C: one line saying what is safe on disk, no traceback
+        print(f"rpt-torchrl collect: {err}", file=sys.stderr)
+        return 130
     print(
         f"{args.out}: {meta['num_episodes']} episodes, {meta['num_steps']} steps of {meta['task']} "
         f"(expert success {meta['success_rate']:.0%} over {meta['num_attempts']} attempts)"
@@ -62,7 +158,7 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
     from rpt_torchrl.pipeline import run_pipeline
 
     report = run_pipeline(args.out, preset=args.preset, task=args.task, encoder=args.encoder, seed=args.seed,
-                          progress=not args.quiet, echo=print)
+                          arms=args.arms, progress=not args.quiet, echo=print)
     for name, r in report["success_rate"].items():
         low, high = r["ci95"]
         print(f"{name}: {args.task} success {r['successes']}/{r['episodes']} = "
@@ -105,47 +201,6 @@ def _cmd_encode(args: argparse.Namespace) -> int:
         f"{len(enc['cameras'])} cameras x {meta['latent_dim']} dims, sha256 {enc['sha256'][:12]})"
     )
     return 0
-
-
-def _add_vision_commands(sub) -> None:
-    from rpt_torchrl.vision.mae import MAEConfig
-    from rpt_torchrl.vision.vit import POOLS
-
-    d = MAEConfig()
-    pre = sub.add_parser("pretrain-vision", help="in-domain MAE pre-training of a ViT encoder on dataset frames")
-    pre.add_argument("--data", nargs="+", required=True, help="dataset directories with camera images")
-    pre.add_argument("--out", required=True, help="encoder file to write (and OUT.loss.png beside it)")
-    pre.add_argument("--arch", default=d.arch, choices=["vit_tiny", "vit_small", "vit_base", "vit_large"])
-    pre.add_argument("--depth", type=int, default=d.depth,
-                     help=f"Transformer blocks (default {d.depth}, half of vit_tiny, to fit a CPU; 0: the arch's own)")
-    pre.add_argument("--image-size", type=int, default=d.image_size)
-    pre.add_argument("--patch-size", type=int, default=d.patch_size)
-    pre.add_argument("--steps", type=int, default=d.steps)
-    pre.add_argument("--batch-size", type=int, default=d.batch_size)
-    pre.add_argument("--lr", type=float, default=d.lr, help="peak AdamW learning rate (warmup, then cosine)")
-    pre.add_argument("--seed", type=int, default=d.seed)
-    pre.add_argument("--mask-ratio", type=float, default=d.mask_ratio, help="hidden fraction of patches")
-    pre.add_argument("--no-norm-pix-loss", action="store_true",
-                     help="reconstruct absolute pixels, not per-patch normalized ones")
-    pre.add_argument("--pool", default=d.pool, choices=list(POOLS),
-                     help="latent stored with the encoder: mean of the patch tokens (RPT), CLS, or keypoints "
-                          "(each channel's spatial soft-argmax)")
-    pre.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 is faster on a busy 2-core box)")
-    pre.add_argument("--save-every", type=int, default=None, help="also write the encoder every N steps")
-    pre.add_argument("--quiet", action="store_true", help="no progress bar")
-    pre.add_argument("--verbose", action="store_true", help="log progress messages")
-    pre.set_defaults(func=_cmd_pretrain_vision)
-
-    enc = sub.add_parser("encode", help="write a copy of a dataset with frozen-encoder latents instead of pixels")
-    enc.add_argument("--data", required=True, help="dataset directory to encode")
-    enc.add_argument("--encoder", required=True, help="ENCODER.pt (pretrain-vision output) or mvp:CHECKPOINT.pth")
-    enc.add_argument("--out", required=True, help="output dataset directory")
-    enc.add_argument("--pool", default=None, choices=list(POOLS),
-                     help="override the encoder's pooling (default: the file's; mean for mvp:)")
-    enc.add_argument("--keep-images", action="store_true", help="keep the camera images next to the latents")
-    enc.add_argument("--batch-size", type=int, default=256, help="steps per encoder call (one image per camera each)")
-    enc.add_argument("--quiet", action="store_true", help="no progress bar")
-    enc.set_defaults(func=_cmd_encode)
 
 
 def _train_config(args: argparse.Namespace):
@@ -191,19 +246,25 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     overrides = parse_overrides(args.config)
-    if args.init != SCRATCH and overrides:
+    if args.method == "rpt" and args.init is None:
+        raise ValueError("--init: --method rpt needs a pre-training run directory, or 'scratch' for the baseline.")
+    init = args.init or SCRATCH
+    if init != SCRATCH and overrides:
         raise ValueError("--config sets the architecture of --init scratch only; a pre-trained run brings its own.")
-    summary = finetune(args.data, args.out, init=args.init, trainable=parse_trainable(args.trainable),
+    if args.method != "rpt" and overrides:
+        raise ValueError(f"--config sets RPT's architecture; --method {args.method} uses its own defaults.")
+    summary = finetune(args.data, args.out, method=args.method, init=init, trainable=parse_trainable(args.trainable),
                        episodes=args.episodes, mask_past=tuple(args.mask_past),
-                       model_config=RPTConfig(**overrides) if args.init == SCRATCH else None,
+                       model_config=RPTConfig(**overrides) if init == SCRATCH and args.method == "rpt" else None,
                        train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
                        progress=not args.quiet)
     val = summary["validation"]
     state = "finished" if summary["finished"] else "stopped (resume with --resume)"
-    print(f"{args.out}: fine-tuning ({summary['init']}, trainable={summary['trainable']}: "
+    arm = args.method if args.method != "rpt" else summary["init"]
+    print(f"{args.out}: fine-tuning ({arm}, trainable={summary['trainable']}: "
           f"{summary['trainable_parameters']} parameters) on {summary['train_episodes']} demos {state} at step "
-          f"{summary['step']}/{summary['total_steps']} in {summary['elapsed_s']:.0f} s, train BC loss "
-          f"{summary['final_train_loss']:.4f}" + (f", validation {val['bc_loss']:.4f}" if val else ""))
+          f"{summary['step']}/{summary['total_steps']} in {summary['elapsed_s']:.0f} s, train loss "
+          f"{summary['final_train_loss']:.4f}" + (f", validation BC loss {val['bc_loss']:.4f}" if val else ""))
     return 0
 
 
@@ -225,114 +286,250 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_training_arguments(parser: argparse.ArgumentParser, *, epochs: int, batch_size: int) -> None:
+# Each subcommand's options. They run when the subcommand is used, so their imports (and the
+# torch / MuJoCo imports behind them) never slow down another command or the top-level help.
+
+def _render_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.envs import make_env
+    from rpt_torchrl.viz import contact_sheet
+
+    env = _keyword_defaults(make_env)
+    parser.add_argument("--task", required=True, choices=_task_names(), help="the task to run")
+    parser.add_argument("--out", required=True, help="PNG file to write")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the layout and the expert")
+    parser.add_argument("--image-size", type=int, default=env["image_size"], help="camera image side in pixels")
+    parser.add_argument("--cameras", type=_cameras, default=",".join(env["cameras"]),
+                        help="comma-separated camera names")
+    parser.add_argument("--columns", type=int, default=_keyword_defaults(contact_sheet)["columns"],
+                        help="time steps shown per camera")
+    parser.add_argument("--noise", action="store_true", help="use the expert's default diversity noise")
+    parser.set_defaults(func=_cmd_render)
+
+
+def _collect_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.data import CollectConfig
+
+    d = _field_defaults(CollectConfig)
+    parser.add_argument("--task", required=True, choices=_task_names(), help="the task the expert demonstrates")
+    parser.add_argument("--episodes", type=int, required=True, help="episodes to store")
+    parser.add_argument("--out", required=True, help="dataset directory (rerun to resume or append)")
+    parser.add_argument("--workers", type=int, default=d["workers"], help="environment processes")
+    parser.add_argument("--image-size", type=int, default=d["image_size"], help="camera image side in pixels")
+    parser.add_argument("--seed", type=int, default=d["seed"], help="base seed; episode i is seeded SEED + i")
+    parser.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
+    parser.add_argument("--cameras", type=_cameras, default=",".join(d["cameras"]),
+                        help="comma-separated; an empty string records state only")
+    parser.add_argument("--no-noise", action="store_true", help="expert without diversity noise")
+    parser.add_argument("--noise-scale", type=float, default=1.0,
+                        help="multiply the expert's pose noise (5 mm / 5 deg); 4 gives many failed grasps")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_cmd_collect, record_command=True)
+
+
+def _pipeline_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.pipeline import ARMS, PRESETS, run_pipeline
+
+    d = _keyword_defaults(run_pipeline)
+    parser.add_argument("--out", default="runs/pipeline", help="run directory (rerun the same command to resume)")
+    parser.add_argument("--preset", default=d["preset"], choices=list(PRESETS),
+                        help="tiny: wiring check in minutes; small: learns on 2 CPU cores in under 45 minutes; "
+                             "full: GPU")
+    parser.add_argument("--task", default=d["task"], choices=_task_names(), help="fine-tuning and evaluation task")
+    parser.add_argument("--encoder", default=d["encoder"],
+                        help="mvp:PATH to use an MVP checkpoint (default: train an in-domain MAE encoder)")
+    parser.add_argument("--seed", type=int, default=d["seed"],
+                        help="training seed (collection and evaluation seeds are fixed per task)")
+    parser.add_argument("--arms", nargs="+", default=list(d["arms"]), choices=list(ARMS),
+                        help="policies fine-tuned and evaluated on the same demonstrations and layouts: rpt, "
+                             "scratch (same network, no pre-training), act and diffusion (TorchRL's)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(func=_cmd_pipeline)
+
+
+def _pretrain_vision_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.vision.mae import MAEConfig
+    from rpt_torchrl.vision.vit import ARCHS, POOLS
+
+    d = MAEConfig()
+    parser.add_argument("--data", nargs="+", required=True, help="dataset directories with camera images")
+    parser.add_argument("--out", required=True, help="encoder file to write (and OUT.loss.png beside it)")
+    parser.add_argument("--arch", default=d.arch, choices=list(ARCHS), help="the ViT's named architecture")
+    parser.add_argument("--depth", type=int, default=d.depth,
+                        help="Transformer blocks (half of vit_tiny's by default, to fit a CPU; 0: the arch's own)")
+    parser.add_argument("--image-size", type=int, default=d.image_size, help="input image side in pixels")
+    parser.add_argument("--patch-size", type=int, default=d.patch_size, help="ViT patch side in pixels")
+    parser.add_argument("--steps", type=int, default=d.steps, help="optimizer steps")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step")
+    parser.add_argument("--lr", type=float, default=d.lr, help="peak AdamW learning rate (warmup, then cosine)")
+    parser.add_argument("--seed", type=int, default=d.seed, help="seeds the initialisation, masks and sampling")
+    parser.add_argument("--mask-ratio", type=float, default=d.mask_ratio, help="hidden fraction of patches")
+    parser.add_argument("--no-norm-pix-loss", action="store_true",
+                        help="reconstruct absolute pixels, not per-patch normalized ones")
+    parser.add_argument("--pool", default=d.pool, choices=list(POOLS),
+                        help="latent stored with the encoder: mean of the patch tokens (RPT), CLS, or keypoints "
+                             "(each channel's spatial soft-argmax)")
+    parser.add_argument("--threads", type=int, default=d.threads,
+                        help="torch CPU threads (default: torch's own; 1 is faster on a busy 2-core box)")
+    parser.add_argument("--save-every", type=int, default=d.save_every,
+                        help="also write the encoder every N steps (default: at the end only)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--verbose", action="store_true", help="log progress messages")
+    parser.set_defaults(func=_cmd_pretrain_vision)
+
+
+def _encode_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.vision.encode import encode_dataset
+    from rpt_torchrl.vision.vit import POOLS
+
+    d = _keyword_defaults(encode_dataset)
+    parser.add_argument("--data", required=True, help="dataset directory to encode")
+    parser.add_argument("--encoder", required=True, help="ENCODER.pt (pretrain-vision output) or mvp:CHECKPOINT.pth")
+    parser.add_argument("--out", required=True, help="output dataset directory")
+    parser.add_argument("--pool", default=d["pool"], choices=list(POOLS),
+                        help="override the encoder's pooling (default: the file's; mean for mvp:)")
+    parser.add_argument("--keep-images", action="store_true", help="keep the camera images next to the latents")
+    parser.add_argument("--batch-size", type=int, default=d["batch_size"],
+                        help="steps per encoder call (one image per camera each)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_cmd_encode)
+
+
+def _training_options(parser: argparse.ArgumentParser) -> None:
+    """The options ``pretrain`` and ``finetune`` share; defaults from :class:`~rpt_torchrl.train.TrainConfig`."""
+    from rpt_torchrl.train.loop import LOGGERS, TrainConfig
+
+    d = TrainConfig()
     parser.add_argument("--out", required=True, help="run directory (checkpoint.pt, summary.json, logs/, curves.png)")
     parser.add_argument("--config", nargs="*", default=[], metavar="NAME=VALUE",
-                        help="RPTConfig fields, e.g. hidden_dim=128 context_length=8 masking=timestep")
-    parser.add_argument("--epochs", type=int, default=epochs)
-    parser.add_argument("--batch-size", type=int, default=batch_size, help="windows per step, over all processes")
-    parser.add_argument("--lr", type=float, default=4e-4)
-    parser.add_argument("--weight-decay", type=float, default=0.01)
-    parser.add_argument("--warmup-epochs", type=float, default=None, help="default: a sixth of --epochs (paper: 50/300)")
-    parser.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out")
-    parser.add_argument("--seed", type=int, default=0)
+                        help="RPTConfig fields, e.g. hidden_dim=128 context_length=8 masking=timestep "
+                             "(default: none, RPTConfig's defaults)")
+    parser.add_argument("--epochs", type=int, default=d.epochs, help="passes over the training windows")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size, help="windows per step, over all processes")
+    parser.add_argument("--lr", type=float, default=d.lr, help="peak AdamW learning rate")
+    parser.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
+    parser.add_argument("--warmup-epochs", type=float, default=None,
+                        help="linear warm-up length (default: a sixth of --epochs, as the paper's 50/300)")
+    parser.add_argument("--val-fraction", type=float, default=d.val_fraction, help="share of episodes held out")
+    parser.add_argument("--seed", type=int, default=d.seed, help="seeds the initialisation, the split and sampling")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
-    parser.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
+    parser.add_argument("--logger", default=d.logger, choices=list(LOGGERS), help="where the losses are logged")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
-    parser.add_argument("--stop-after", type=int, default=None, help="stop after this many steps (resume later)")
+    parser.add_argument("--stop-after", type=int, default=None,
+                        help="stop after this many steps, to resume later (default: run to the end)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _add_training_commands(sub) -> None:
-    pre = sub.add_parser("pretrain", help="masked sensorimotor pre-training on encoded datasets "
-                                          "(under torchrun: DistributedDataParallel)")
-    pre.add_argument("--data", nargs="+", required=True, help="encoded dataset directories (rpt-torchrl encode)")
-    _add_training_arguments(pre, epochs=30, batch_size=64)
-    pre.set_defaults(func=_cmd_pretrain)
+def _pretrain_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", nargs="+", required=True, help="encoded dataset directories (rpt-torchrl encode)")
+    _training_options(parser)
+    parser.set_defaults(func=_cmd_pretrain)
 
-    fine = sub.add_parser("finetune", help="behaviour cloning of an action-chunk actor (RPT or from scratch)")
-    fine.add_argument("--data", nargs="+", required=True, help="encoded demonstration datasets")
-    fine.add_argument("--init", required=True, help="a pre-training run directory, or 'scratch'")
-    fine.add_argument("--trainable", default="all", help="all (full), head (linear probe) or K (last K blocks)")
-    fine.add_argument("--episodes", type=int, default=None, help="use the first N demonstrations")
-    fine.add_argument("--mask-past", nargs="*", default=[], metavar="MODALITY",
-                      help="modalities hidden behind their mask token at the past context steps, e.g. 'action' "
-                           "against copycat extrapolation (default: none, as RPT)")
-    _add_training_arguments(fine, epochs=30, batch_size=64)
-    fine.set_defaults(func=_cmd_finetune)
 
-    ev = sub.add_parser("evaluate", help="success rate of a fine-tuned actor over seeded episodes")
-    ev.add_argument("--policy", required=True, help="a fine-tuning run directory")
-    ev.add_argument("--task", required=True, choices=["pick", "bin_pick", "stack", "destack"])
-    ev.add_argument("--episodes", type=int, default=50)
-    ev.add_argument("--seed", type=int, default=1_000_000, help="base seed; episode i is seeded SEED + i")
-    ev.add_argument("--out", required=True)
-    ev.add_argument("--workers", type=int, default=2, help="ParallelEnv processes")
-    ev.add_argument("--replan-interval", type=int, default=None, help="actions executed per chunk (default: all)")
-    ev.add_argument("--temporal-ensemble", type=float, default=None, metavar="DECAY",
-                    help="query every step and ensemble overlapping chunks (ACT's m, e.g. 0.01)")
-    ev.add_argument("--video", type=int, default=0, help="episodes to save as GIFs")
-    ev.add_argument("--encoder", default=None, help="the encoder file, if it moved since encoding")
-    ev.add_argument("--threads", type=int, default=0, help="torch threads of the policy process (0: torch's default)")
-    ev.add_argument("--quiet", action="store_true")
-    ev.set_defaults(func=_cmd_evaluate)
+def _finetune_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.train.finetune import finetune
+
+    d = _keyword_defaults(finetune)
+    from rpt_torchrl.train.finetune import METHODS
+
+    parser.add_argument("--data", nargs="+", required=True, help="encoded demonstration datasets")
+    parser.add_argument("--method", default=d["method"], choices=list(METHODS),
+                        help="rpt: RPT's chunk actor (pre-trained with --init RUN, or scratch); act / diffusion: "
+                             "TorchRL's ACT or diffusion policy on the same latents, state and chunk")
+    parser.add_argument("--init", default=None,
+                        help="a pre-training run directory, or 'scratch' (required for --method rpt; "
+                             "act and diffusion train from scratch)")
+    parser.add_argument("--trainable", default=d["trainable"],
+                        help="all (full), head (linear probe) or K (last K blocks)")
+    parser.add_argument("--episodes", type=int, default=d["episodes"],
+                        help="use the first N demonstrations (default: all)")
+    parser.add_argument("--mask-past", nargs="*", default=list(d["mask_past"]), metavar="MODALITY",
+                        help="modalities hidden behind their mask token at the past context steps, e.g. 'action' "
+                             "against copycat extrapolation (default: none, as RPT)")
+    _training_options(parser)
+    parser.set_defaults(func=_cmd_finetune)
+
+
+def _evaluate_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.evaluate import evaluate
+
+    d = _keyword_defaults(evaluate)
+    parser.add_argument("--policy", required=True, help="a fine-tuning run directory")
+    parser.add_argument("--task", required=True, choices=_task_names(), help="the task to run")
+    parser.add_argument("--episodes", type=int, default=d["episodes"], help="evaluation episodes")
+    parser.add_argument("--seed", type=int, default=d["seed"], help="base seed; episode i is seeded SEED + i")
+    parser.add_argument("--out", required=True, help="directory for results.json and the videos")
+    parser.add_argument("--workers", type=int, default=d["workers"], help="ParallelEnv processes")
+    parser.add_argument("--replan-interval", type=int, default=d["replan_interval"],
+                        help="actions executed per chunk (default: all)")
+    parser.add_argument("--temporal-ensemble", type=float, default=d["temporal_ensemble"], metavar="DECAY",
+                        help="query every step and ensemble overlapping chunks (ACT's m, e.g. 0.01; "
+                             "default: execute each chunk open loop)")
+    parser.add_argument("--video", type=int, default=d["video"], help="episodes to save as GIFs")
+    parser.add_argument("--encoder", default=d["encoder"],
+                        help="the encoder file, if it moved since encoding (default: the recorded one)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads of the policy process (0: torch's default)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_cmd_evaluate)
+
+
+SUBCOMMANDS: tuple[tuple[str, str, Callable[[argparse.ArgumentParser], None]], ...] = (
+    ("render", "run one scripted episode and save a contact sheet of the cameras", _render_options),
+    ("collect", "collect scripted-expert trajectories into a dataset directory", _collect_options),
+    ("pipeline", "the whole method: collect, vision, encode, pre-train, fine-tune each arm (--arms), evaluate, "
+                 "report", _pipeline_options),
+    ("pretrain-vision", "in-domain MAE pre-training of a ViT encoder on dataset frames", _pretrain_vision_options),
+    ("encode", "write a copy of a dataset with frozen-encoder latents instead of pixels", _encode_options),
+    ("pretrain", "masked sensorimotor pre-training on encoded datasets (under torchrun: DistributedDataParallel)",
+     _pretrain_options),
+    ("finetune", "behaviour cloning of a chunk actor: RPT (pre-trained or scratch), or TorchRL's ACT or "
+                 "diffusion policy", _finetune_options),
+    ("evaluate", "success rate of a fine-tuned actor over seeded episodes", _evaluate_options),
+)
+"""``(name, help, add_options)`` of each subcommand, in the order ``--help`` lists them."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rpt-torchrl", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    """The ``rpt-torchrl`` parser; each subcommand declares its options when it is used.
 
-    render = sub.add_parser("render", help="run one scripted episode and save a contact sheet of the cameras")
-    render.add_argument("--task", required=True, choices=["pick", "bin_pick", "stack", "destack"])
-    render.add_argument("--out", required=True, help="PNG file to write")
-    render.add_argument("--seed", type=int, default=0)
-    render.add_argument("--image-size", type=int, default=128)
-    render.add_argument("--cameras", type=_cameras, default=("hand", "left", "right"))
-    render.add_argument("--columns", type=int, default=8, help="time steps shown per camera")
-    render.add_argument("--noise", action="store_true", help="use the expert's default diversity noise")
-    render.set_defaults(func=_cmd_render)
-
-    col = sub.add_parser("collect", help="collect scripted-expert trajectories into a dataset directory")
-    col.add_argument("--task", required=True, choices=["pick", "bin_pick", "stack", "destack"])
-    col.add_argument("--episodes", type=int, required=True, help="episodes to store")
-    col.add_argument("--out", required=True, help="dataset directory (rerun to resume or append)")
-    col.add_argument("--workers", type=int, default=1, help="environment processes")
-    col.add_argument("--image-size", type=int, default=128)
-    col.add_argument("--seed", type=int, default=0)
-    col.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
-    col.add_argument("--cameras", type=_cameras, default=("hand", "left", "right"),
-                     help="comma-separated; an empty string records state only")
-    col.add_argument("--no-noise", action="store_true", help="expert without diversity noise")
-    col.add_argument("--noise-scale", type=float, default=1.0,
-                     help="multiply the expert's pose noise (5 mm / 5 deg); 4 gives many failed grasps")
-    col.add_argument("--quiet", action="store_true", help="no progress bar")
-    col.set_defaults(func=_cmd_collect, record_command=True)
-
-    pipeline = sub.add_parser("pipeline", help="the whole method: collect, vision, encode, pre-train, "
-                                                 "fine-tune RPT and scratch, evaluate, report")
-    pipeline.add_argument("--out", default="runs/pipeline")
-    pipeline.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                          help="tiny: wiring check in minutes; small: learns on 2 CPU cores in under 45 minutes; full: GPU")
-    pipeline.add_argument("--task", default="pick", choices=["pick", "bin_pick", "stack", "destack"],
-                          help="fine-tuning and evaluation task")
-    pipeline.add_argument("--encoder", default=None, help="mvp:PATH to use an MVP checkpoint instead of in-domain MAE")
-    pipeline.add_argument("--seed", type=int, default=0)
-    pipeline.add_argument("--quiet", action="store_true", help="no progress bars")
-    pipeline.set_defaults(func=_cmd_pipeline)
-
-    _add_vision_commands(sub)
-    _add_training_commands(sub)
+    Examples:
+        >>> build_parser().parse_args(["pretrain", "--data", "encoded/pick", "--out", "runs/pre"]).epochs
+        30
+    """
+    parser = argparse.ArgumentParser(prog="rpt-torchrl", description=DESCRIPTION, formatter_class=_HelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Subcommand)
+    for name, text, add_options in SUBCOMMANDS:
+        sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".", add_options=add_options)
     return parser
 
 
+HIDDEN_WARNINGS: tuple[tuple[type[Warning], str], ...] = (
+    # TorchRL 0.15 announces a new default for collectors that sync policy weights to their
+    # workers; the scripted expert has none to sync. Passing the scheme explicitly in
+    # data/collect.py silences it but, with torchrl 0.15, leaves the process hanging at exit.
+    (FutureWarning, r"SharedMemWeightSyncScheme was created without `atomic`"),
+)
+"""``(category, message regex)`` of the library warnings the command line does not print (a
+program importing the library still sees them)."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (ValueError, KeyError) as err:
-        print(f"rpt-torchrl {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    """Runs one ``rpt-torchrl`` command; returns its exit code.
+
+    A bad input (a ``ValueError``: ``DatasetError``, ``CheckpointError``,
+    ``SettingsMismatchError``, ...) prints one line and returns 2; any other exception is a bug
+    and propagates with its traceback. The :data:`HIDDEN_WARNINGS` are not printed while it runs.
+    """
+    with warnings.catch_warnings():
+        for category, message in HIDDEN_WARNINGS:
+            warnings.filterwarnings("ignore", message=message, category=category)
+        args = build_parser().parse_args(argv)
+        try:
+            return args.func(args)
+        except (DatasetError, CheckpointError, SettingsMismatchError, ValueError) as err:
+            print(f"rpt-torchrl {args.command}: error: {err}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

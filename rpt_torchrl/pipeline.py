@@ -3,8 +3,10 @@
 collect (pre-training tasks + the target task's demonstrations) → in-domain MAE encoder (or an
 MVP checkpoint) → encode → masked pre-training → fine-tune RPT and the scratch baseline on the
 same demonstrations → evaluate both on unseen layouts → ``report.md`` / ``report.json`` + plots.
-Every stage is skipped when its output exists with the same settings, so an interrupted run
-continues where it stopped; other settings in the same ``--out`` are refused.
+A stage is done iff its output directory holds its record, ``stage.json``, with the same
+settings (:func:`run_stage`): an interrupted run continues where it stopped, a finished one
+redoes nothing, and other settings in the same ``--out`` are refused. To redo a stage, remove
+its directory and those of the stages that read it.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ import json
 import logging
 import pathlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from rpt_torchrl.data.format import write_json_atomic
+from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
+from rpt_torchrl.identity import check_identity
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +42,7 @@ class Preset:
         eval_episodes: evaluation episodes per policy.
         workers: collection and evaluation processes.
         temporal_ensemble: evaluate with ACT's temporal ensembling (query every step, this
-            decay ``m``) instead of executing each 16-action chunk open loop; ``None``: open loop.
+            decay ``m``) instead of executing each action chunk open loop; ``None``: open loop.
         mask_past: modalities both fine-tuned actors (RPT and scratch) see only at the current
             step (:class:`~rpt_torchrl.models.ActionChunkActor`); ``()``: the whole history.
     """
@@ -75,31 +78,109 @@ PRESETS = {
                    eval_episodes=200, workers=8),
 }
 PRETRAIN_TASKS = ("pick", "bin_pick")
+ARMS = ("rpt", "scratch", "act", "diffusion")
+"""What the pipeline can fine-tune and evaluate on the same demonstrations and layouts: RPT
+(pre-trained trunk), ``scratch`` (the same network untrained), and TorchRL's ACT and diffusion
+policy on the same latents and state (:mod:`rpt_torchrl.peers`)."""
+DEFAULT_ARMS = ("rpt", "scratch")
 TASK_SEEDS = {"pick": 0, "bin_pick": 100_000, "stack": 200_000, "destack": 300_000}
 """Collection seeds per task: layouts never repeat across tasks, nor in evaluation (1 000 000+)."""
 
 
-def _stage_guard(path: pathlib.Path, settings: dict[str, Any]) -> bool:
-    """True if ``path`` records these settings (skip the stage); raises if it records others."""
+STAGE_RECORD = "stage.json"
+"""The file a finished stage leaves in its output directory: ``{"stage", "settings", "seconds"}``."""
+
+
+def run_stage(name: str, directory: pathlib.Path, settings: dict[str, Any], fn: Callable[[], Any]) -> tuple[bool, Any]:
+    """Runs one pipeline stage unless it is done; the one rule the pipeline resumes by.
+
+    A stage is done iff ``directory/stage.json`` exists and records the same ``settings``
+    (:func:`~rpt_torchrl.identity.check_identity`: other settings are refused). Otherwise ``fn``
+    runs and, once it returns, the record is written atomically with the seconds it took.
+
+    Args:
+        name: the stage's name, e.g. ``"collect pick"``.
+        directory: the stage's output directory (its record goes there).
+        settings: everything that makes the stage's output what it is (JSON values).
+        fn: makes the output.
+
+    Returns:
+        ``(done_before, result)``: whether the record was found (``fn`` not called, ``result``
+        ``None``), else ``fn``'s result; the record's ``seconds`` are in ``directory/stage.json``.
+
+    Raises:
+        SettingsMismatchError: the record holds other settings; the message names each field.
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> where = pathlib.Path(tempfile.mkdtemp()) / "stage"
+        >>> run_stage("demo", where, {"seed": 0}, lambda: "made")
+        (False, 'made')
+        >>> run_stage("demo", where, {"seed": 0}, lambda: "made again")
+        (True, None)
+        >>> run_stage("demo", where, {"seed": 1}, lambda: "other")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        rpt_torchrl.identity.SettingsMismatchError: ... (seed: recorded 0, asked 1): use another --out, or ...
+    """
+    record = read_stage_record(directory)
+    if record is not None:
+        check_identity(record["settings"], settings, where=f"{directory} (pipeline stage {name!r})",
+                       fix="use another --out, or the settings it was made with")
+        return True, None
+    start = time.perf_counter()
+    result = fn()
+    write_json_atomic(directory / STAGE_RECORD, {"stage": name, "settings": settings,
+                                                 "seconds": round(time.perf_counter() - start, 1)})
+    return False, result
+
+
+def read_stage_record(directory: pathlib.Path) -> dict[str, Any] | None:
+    """The stage record in ``directory`` (``None`` if there is none).
+
+    Runs made before stage records only left one for the vision stage, holding the settings
+    themselves; it reads as a record of those settings.
+    """
+    path = directory / STAGE_RECORD
     if not path.exists():
-        return False
-    recorded = json.loads(path.read_text())
-    if recorded != settings:
-        differ = sorted(k for k in set(recorded) | set(settings) if recorded.get(k) != settings.get(k))
-        raise ValueError(f"{path.parent} was made with other settings ({differ} differ): use another --out.")
-    return True
+        return None
+    record = json.loads(path.read_text())
+    if "settings" in record:
+        return record
+    legacy = {}  # {"mae": {...}, "data": [...]}, read as the flat settings of today's vision stage
+    for key, value in record.items():
+        legacy |= _flat(key, value) if isinstance(value, dict) else {key: value}
+    return {"settings": legacy, "seconds": None}
+
+
+def _flat(prefix: str, fields: dict[str, Any]) -> dict[str, Any]:
+    """``{"prefix.name": value}``: a mismatch then names the very field that differs."""
+    return {f"{prefix}.{k}": v for k, v in fields.items()}
 
 
 def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "pick", encoder: str | None = None,
-                 seed: int = 0, progress: bool = True, echo: Callable[[str], None] = log.info) -> dict[str, Any]:
+                 seed: int = 0, arms: Sequence[str] = DEFAULT_ARMS, progress: bool = True,
+                 echo: Callable[[str], None] = log.info) -> dict[str, Any]:
     """Runs (or resumes) the pipeline into ``out``; returns the report (also ``out/report.json``).
 
+    Each stage is done iff its output directory holds a stage record with the same settings
+    (:func:`run_stage`); a rerun of a finished pipeline redoes nothing, and other settings in
+    the same ``out`` are refused.
+
     Keyword Args:
-        preset: ``tiny``, ``small`` or ``full`` (:data:`PRESETS`).
-        task: the fine-tuning and evaluation task.
+        preset: ``tiny``, ``small`` or ``full`` (:data:`PRESETS`). Defaults to ``"tiny"``.
+        task: the fine-tuning and evaluation task. Defaults to ``"pick"``.
         encoder: ``mvp:PATH`` to use an MVP checkpoint instead of training an MAE encoder.
-        seed: training seed (collection and evaluation seeds are fixed per task).
-        echo: called with one line per stage.
+            Defaults to ``None`` (in-domain MAE).
+        seed: training seed (collection and evaluation seeds are fixed per task). Defaults to 0.
+        arms: the policies to fine-tune and evaluate, from :data:`ARMS`. Defaults to
+            :data:`DEFAULT_ARMS` (RPT and scratch).
+        progress: show progress bars. Defaults to ``True``.
+        echo: called with one line per stage. Defaults to logging at INFO level.
+
+    Raises:
+        SettingsMismatchError: ``out`` holds a stage made with other settings.
+        ValueError: an unknown ``preset``.
     """
     from rpt_torchrl.data import CollectConfig, collect
     from rpt_torchrl.evaluate import EVAL_SEED, evaluate
@@ -110,6 +191,10 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
 
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}.")
+    arms = tuple(dict.fromkeys(arms))
+    unknown = [a for a in arms if a not in ARMS]
+    if unknown or not arms:
+        raise ValueError(f"--arms {' '.join(arms)}: choose one or more of {' '.join(ARMS)}.")
     p = PRESETS[preset]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -117,18 +202,16 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     timings_file = out / "timings.json"
     earlier = json.loads(timings_file.read_text()) if timings_file.exists() else {}
 
-    def stage(name: str, fn: Callable[[], Any], skip: bool = False, done: pathlib.Path | None = None) -> Any:
-        """Runs ``fn`` unless ``skip``; ``done``: a file whose presence means ``fn`` will only
-        check its finished output (it is still called, to refuse other settings)."""
-        found_done = skip or (done is not None and done.exists() and name in earlier)
+    def stage(name: str, directory: pathlib.Path, settings: dict[str, Any], fn: Callable[[], Any]) -> Any:
         start = time.perf_counter()
-        result = None if skip else fn()
+        done, result = run_stage(name, directory, settings, fn)
         seconds = round(time.perf_counter() - start, 1)
+        recorded = read_stage_record(directory)["seconds"]
         # A stage found done keeps the time it took when it ran.
-        timings[name] = {**earlier.get(name, {"seconds": seconds}), "skipped": True} if found_done else \
-            {"seconds": seconds, "skipped": False}
+        timings[name] = {"seconds": earlier.get(name, {}).get("seconds", seconds) if recorded is None else recorded,
+                         "skipped": done}
         write_json_atomic(timings_file, {**earlier, **timings})
-        echo(f"{name}: {'already done' if skip else 'done'} ({seconds:.0f} s)")
+        echo(f"{name}: {'already done' if done else 'done'} ({seconds:.0f} s)")
         return result
 
     tasks = list(dict.fromkeys([*PRETRAIN_TASKS, task]))
@@ -136,75 +219,95 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     for t in tasks:
         config = CollectConfig(t, episodes[t], workers=p.workers, image_size=p.image_size, seed=TASK_SEEDS[t])
         dest = out / "data" / t
-        done = (dest / "meta.json").exists() and json.loads((dest / "meta.json").read_text())["num_episodes"] >= episodes[t]
-        stage(f"collect {t}", lambda c=config, d=dest: collect(c, d, command=f"rpt-torchrl pipeline --out {out}",
-                                                               progress=progress), skip=done)
+        stage(f"collect {t}", dest, {"task": t, "episodes": episodes[t], "image_size": p.image_size,
+                                     "seed": TASK_SEEDS[t]},
+              lambda c=config, d=dest: collect(c, d, command=f"rpt-torchrl pipeline --out {out}", progress=progress))
 
     if encoder is None:
         mae = MAEConfig(**{**p.mae, "seed": seed})
-        settings = {"mae": _mae_settings(mae), "data": [str(out / "data" / t) for t in PRETRAIN_TASKS]}
         spec = str(out / "vision" / "encoder.pt")
-        guard = out / "vision" / "stage.json"
-        if not _stage_guard(guard, settings):
-            stage("vision (MAE)", lambda: pretrain_mae([out / "data" / t for t in PRETRAIN_TASKS], spec, mae,
-                                                      progress=progress))
-            write_json_atomic(guard, settings)
-        else:
-            stage("vision (MAE)", lambda: None, skip=True)
+        stage("vision (MAE)", out / "vision",
+              {"data": [str(out / "data" / t) for t in PRETRAIN_TASKS], **_flat("mae", _mae_settings(mae))},
+              lambda: pretrain_mae([out / "data" / t for t in PRETRAIN_TASKS], spec, mae, progress=progress))
     else:
         spec = encoder
     for t in tasks:
-        stage(f"encode {t}", lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress),
-              done=out / "encoded" / t / "meta.json")
+        stage(f"encode {t}", out / "encoded" / t, {"source": str(out / "data" / t), "encoder": spec},
+              lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress))
 
     model = RPTConfig(**p.model)
     train = TrainConfig(epochs=p.pretrain_epochs, batch_size=p.batch_size, warmup_epochs=p.pretrain_epochs / 6,
                         seed=seed)
-    stage("pretrain", lambda: pretrain([out / "encoded" / t for t in PRETRAIN_TASKS], out / "pretrain",
-                                       model_config=model, train_config=train, resume=True, progress=progress),
-          done=_finished(out / "pretrain"))
+    pretrain_data = [out / "encoded" / t for t in PRETRAIN_TASKS]
+    trunk = _flat("model", p.model)
+    stage("pretrain", out / "pretrain", {"data": [str(d) for d in pretrain_data], **trunk,
+                                         "epochs": p.pretrain_epochs, "batch_size": p.batch_size, "seed": seed},
+          lambda: pretrain(pretrain_data, out / "pretrain", model_config=model, train_config=train, resume=True,
+                           progress=progress))
     ft_train = dataclasses.replace(train, epochs=p.finetune_epochs, warmup_epochs=p.finetune_epochs / 6)
-    finetuned = {}
-    for name, init in (("rpt", out / "pretrain"), ("scratch", "scratch")):
-        finetuned[name] = stage(f"finetune {name}", lambda init=init, name=name: finetune(
-            out / "encoded" / task, out / f"finetune_{name}", init=init, episodes=p.demos, mask_past=p.mask_past,
-            model_config=model if init == "scratch" else None, train_config=ft_train, resume=True,
-            progress=progress), done=_finished(out / f"finetune_{name}"))
+    finetuned = arms
+    for name in finetuned:
+        method = name if name in ("act", "diffusion") else "rpt"
+        init = out / "pretrain" if name == "rpt" else "scratch"
+        if method == "rpt":
+            settings = {"data": str(out / "encoded" / task), "init": str(init), "demos": p.demos,
+                        "mask_past": list(p.mask_past), **trunk, "epochs": p.finetune_epochs,
+                        "batch_size": p.batch_size, "seed": seed}
+        else:  # a peer: its own architecture (defaults), RPT's chunk and training length
+            settings = {"data": str(out / "encoded" / task), "method": method, "demos": p.demos,
+                        "chunk_size": model.chunk_size, "epochs": p.finetune_epochs, "batch_size": p.batch_size,
+                        "seed": seed}
+        stage(f"finetune {name}", out / f"finetune_{name}", settings,
+              lambda init=init, name=name, method=method: finetune(
+                  out / "encoded" / task, out / f"finetune_{name}", method=method, init=init, episodes=p.demos,
+                  mask_past=p.mask_past if method == "rpt" else (),
+                  chunk_size=None if method == "rpt" else model.chunk_size,
+                  model_config=model if init == "scratch" and method == "rpt" else None, train_config=ft_train,
+                  resume=True, progress=progress))
 
     results = {}
-    for name in ("rpt", "scratch"):
+    for name in finetuned:
         dest = out / f"eval_{name}"
-        settings = {"episodes": p.eval_episodes, "seed": EVAL_SEED, "task": task,
-                    "temporal_ensemble": p.temporal_ensemble}
-        cached = dest / "results.json"
-        if cached.exists() and all(json.loads(cached.read_text()).get(k) == v for k, v in settings.items()) \
-                and (out / f"finetune_{name}" / "checkpoint.pt").stat().st_mtime < cached.stat().st_mtime:
-            results[name] = stage(f"evaluate {name}", lambda: None, skip=True) or json.loads(cached.read_text())
-        else:
-            results[name] = stage(f"evaluate {name}", lambda name=name, dest=dest: evaluate(
-                out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest,
-                workers=p.workers, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
+        settings = {"policy": str(out / f"finetune_{name}"), "task": task, "episodes": p.eval_episodes,
+                    "seed": EVAL_SEED, "temporal_ensemble": p.temporal_ensemble, "video": 2}
+        stage(f"evaluate {name}", dest, settings, lambda name=name, dest=dest: evaluate(
+            out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest,
+            workers=p.workers, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
+        results[name] = json.loads((dest / "results.json").read_text())
 
     from rpt_torchrl.train.importance import run_importance
 
     # whether each actor reads its cameras or extrapolates its history (held-out BC loss, inputs swapped)
-    importance = {n: run_importance(out / f"finetune_{n}")["loss"] for n in finetuned}
+    importance = {n: run_importance(out / f"finetune_{n}")["loss"] for n in finetuned if n in ("rpt", "scratch")}
     report = {
         "preset": preset, "task": task, "demos": p.demos, "pretrain_tasks": list(PRETRAIN_TASKS),
         "pretrain_episodes": {t: episodes[t] for t in PRETRAIN_TASKS}, "encoder": spec,
+        "chunk_size": model.chunk_size,
         "success_rate": {n: {"rate": r["success_rate"], "ci95": r["ci95"], "successes": r["successes"],
                              "episodes": r["episodes"]} for n, r in results.items()},
-        "eval_seeds": results["rpt"]["seeds"], "train_seed": seed,
+        "eval_seeds": results[finetuned[0]]["seeds"], "train_seed": seed, "arms": list(finetuned),
         "pretrain": _summary(out / "pretrain"), "finetune": {n: _summary(out / f"finetune_{n}") for n in finetuned},
         "input_importance": importance, "timings": timings, "total_seconds": round(sum(t["seconds"] for t in timings.values()), 1),
         "preset_settings": dataclasses.asdict(p), "machine": machine_description(),
         "command": f"rpt-torchrl pipeline --preset {preset} --task {task} --out {out}"
-                   + (f" --encoder {encoder}" if encoder else "") + (f" --seed {seed}" if seed else ""),
+                   + (f" --encoder {encoder}" if encoder else "") + (f" --seed {seed}" if seed else "")
+                   + (f" --arms {' '.join(finetuned)}" if finetuned != DEFAULT_ARMS else ""),
     }
-    _plot_success(report, out / "success.png")
-    write_json_atomic(out / "report.json", report)
-    (out / "report.md").write_text(_markdown(report))
+    write_report(report, out)
     return report
+
+
+def write_report(report: dict[str, Any], out: str | pathlib.Path) -> None:
+    """Writes ``report.json``, ``report.md`` and ``success.png`` into ``out``, each atomically.
+
+    Args:
+        report: what :func:`run_pipeline` returns.
+        out: the pipeline directory.
+    """
+    out = pathlib.Path(out)
+    save_figure_atomic(success_figure(report), out / "success.png")
+    write_json_atomic(out / "report.json", report)
+    write_text_atomic(out / "report.md", _markdown(report))
 
 
 def machine_description() -> str:
@@ -229,35 +332,41 @@ def _mae_settings(mae) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if k not in _MAE_FIELDS_ADDED_LATER or v != _MAE_FIELDS_ADDED_LATER[k]}
 
 
-def _finished(run: pathlib.Path) -> pathlib.Path | None:
-    """The run's summary file if the run finished (``None`` otherwise): a resumed stage's marker."""
-    summary = run / "summary.json"
-    return summary if summary.exists() and json.loads(summary.read_text()).get("finished") else None
-
-
 def _summary(run: pathlib.Path) -> dict[str, Any]:
     path = run / "summary.json"
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def _plot_success(report: dict[str, Any], path: pathlib.Path) -> None:
-    import matplotlib
+def success_figure(report: dict[str, Any]):
+    """The success-rate bars of a pipeline report, each with its 95% interval and its rate written above it.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    A rate of 0% has no bar to see: its marker and label sit on the axis.
+
+    Examples:
+        >>> fig = success_figure({"task": "pick", "demos": 5, "preset": "tiny", "success_rate": {
+        ...     "rpt": {"rate": 0.5, "ci95": [0.2, 0.8]}, "scratch": {"rate": 0.0, "ci95": [0.0, 0.4]}}})
+        >>> [t.get_text() for t in fig.axes[0].texts]
+        ['50%', '0%']
+    """
+    from matplotlib.figure import Figure
 
     names = list(report["success_rate"])
     rates = [report["success_rate"][n]["rate"] for n in names]
-    low = [r - report["success_rate"][n]["ci95"][0] for n, r in zip(names, rates)]
-    high = [report["success_rate"][n]["ci95"][1] - r for n, r in zip(names, rates)]
-    fig, ax = plt.subplots(figsize=(4, 3.5), dpi=100)
-    ax.bar(names, rates, yerr=[low, high], capsize=6, color=["tab:blue", "tab:gray"])
+    # clamped: an interval's end can miss the rate by a rounding error (1e-17 above 0%)
+    low = [max(0.0, r - report["success_rate"][n]["ci95"][0]) for n, r in zip(names, rates)]
+    high = [max(0.0, report["success_rate"][n]["ci95"][1] - r) for n, r in zip(names, rates)]
+    fig = Figure(figsize=(4, 3.5), dpi=100)
+    ax = fig.subplots()
+    colours = {"rpt": "tab:blue", "scratch": "tab:gray", "act": "tab:orange", "diffusion": "tab:green"}
+    ax.bar(names, rates, yerr=[low, high], capsize=6, color=[colours.get(n, "tab:purple") for n in names])
+    ax.plot(range(len(names)), rates, linestyle="none", marker="D", color="black", zorder=3, clip_on=False)
+    for i, rate in enumerate(rates):
+        ax.annotate(f"{rate:.0%}", (i, rate), xytext=(8, 4), textcoords="offset points", fontsize=9)
     ax.set_ylim(0, 1)
     ax.set_ylabel(f"success rate ({report['task']}, 95% CI)")
     ax.set_title(f"{report['demos']} demos, preset {report['preset']}")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig
 
 
 def _markdown(report: dict[str, Any]) -> str:
@@ -271,10 +380,11 @@ def _markdown(report: dict[str, Any]) -> str:
     val = (report["pretrain"].get("validation") or {})
     lines += ["", f"- fine-tuning demos: {report['demos']} (first episodes of the `{report['task']}` dataset); "
               f"evaluation seeds {report['eval_seeds'][0]}..{report['eval_seeds'][1]} (unseen layouts)",
-              f"- pre-training data: {report['pretrain_episodes']} episodes",
+              "- pre-training data: " + ", ".join(f"{t} {n}" for t, n in report["pretrain_episodes"].items())
+              + " episodes",
               "- execution: " + (f"temporal ensembling of every step's chunk (m = {te})"
                                  if (te := report["preset_settings"].get("temporal_ensemble")) else
-                                 "each 16-action chunk open loop (the paper's)")]
+                                 f"each {report['chunk_size']}-action chunk open loop (the paper's)")]
     if val:
         lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
                      "predicting the mean")

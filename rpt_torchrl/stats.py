@@ -27,7 +27,7 @@ def wilson_interval(successes: int, trials: int, *, z: float = Z95) -> tuple[flo
     Examples:
         >>> [round(x, 3) for x in wilson_interval(8, 16)]
         [0.28, 0.72]
-        >>> wilson_interval(0, 10)[0], round(wilson_interval(10, 10)[1], 6)
+        >>> wilson_interval(0, 6)[0], wilson_interval(6, 6)[1]
         (0.0, 1.0)
     """
     if trials == 0:
@@ -36,7 +36,10 @@ def wilson_interval(successes: int, trials: int, *, z: float = Z95) -> tuple[flo
     denom = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # Exact bounds at 0 and n successes (the formula leaves ~1e-17 there from rounding).
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
 
 
 def newcombe_difference(successes_a: int, trials_a: int, successes_b: int, trials_b: int, *,

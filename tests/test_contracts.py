@@ -169,7 +169,11 @@ def _peer_case(method: str, part: str):
 
         actor, loss = build_peer(method, latent_dim=CFG.latent_dim, n_cams=3, chunk_size=4,
                                  statistics=unit_statistics(latent_dim=CFG.latent_dim))
-        return actor if part == "actor" else loss
+        if part == "base actor":  # the shared TensorDict side, on the same network
+            from rpt_torchrl.peers import PeerChunkActor
+
+            return PeerChunkActor(actor.net)
+        return actor if part.endswith("actor") else loss
 
     return lambda: Case(_seeded(build), _peer_batch, optional=("action_is_pad",) if part == "loss" else ())
 
@@ -184,6 +188,7 @@ FACTORIES: dict[str, Callable[[], Case]] = {
     "rpt_torchrl.agents.td3bc.ObservationFeatures": _observation_features_case,
     "rpt_torchrl.expert.policy.ScriptedExpert": _expert_case,
     "rpt_torchrl.peers.act.ACTChunkActor": _peer_case("act", "actor"),
+    "rpt_torchrl.peers.inputs.PeerChunkActor": _peer_case("act", "base actor"),
     "rpt_torchrl.peers.act.ACTChunkLoss": _peer_case("act", "loss"),
     "rpt_torchrl.peers.diffusion.DiffusionChunkActor": _peer_case("diffusion", "actor"),
     "rpt_torchrl.peers.diffusion.DiffusionChunkLoss": _peer_case("diffusion", "loss"),

@@ -145,3 +145,43 @@ def test_another_experiments_point_is_reused_only_when_it_is_the_same_run(tmp_pa
                                          episodes=50, epochs=32, eval_episodes=50)
     assert fine.finished() and evaluate.finished()
     assert not grid.reuse_point(tmp_path / "linked", source, **same)  # an existing run is never replaced
+
+
+def test_a_missing_base_run_is_an_error_the_script_turns_into_its_exit_code(tmp_path, capsys, monkeypatch):
+    with pytest.raises(ValueError, match=r"--base .*missing has no finished pipeline run: run `rpt-torchrl pipeline"):
+        grid.base_paths(tmp_path / "missing")
+    monkeypatch.setattr(sys, "argv", ["sample_complexity.py", "--base", str(tmp_path / "missing")])
+    assert grid.run_script(lambda: grid.base_paths(tmp_path / "missing")) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("sample_complexity.py: error: --base ") and err.count("\n") == 1
+
+
+def test_an_experiment_script_without_its_base_run_exits_with_one_line(tmp_path):
+    import subprocess
+
+    script = pathlib.Path(__file__).parents[1] / "experiments" / "sample_complexity.py"
+    done = subprocess.run([sys.executable, str(script), "--base", str(tmp_path / "missing")], capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 1
+    assert "Traceback" not in done.stderr and "has no finished pipeline run" in done.stderr
+
+
+def test_the_task_option_takes_its_choices_from_the_task_registry(monkeypatch):
+    from rpt_torchrl.envs import TASKS
+
+    monkeypatch.setitem(TASKS, "wipe", object)
+    assert grid.experiment_parser(None, name="x").parse_args(["--task", "wipe"]).task == "wipe"
+
+
+def test_tables_and_plots_get_the_usual_mode(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        grid.write_results(tmp_path, title="t", points=[], columns=["init"], argv=["x.py"])
+        row = {"success_rate": 0.0, "ci95": [2.8e-17, 0.3]}  # a Wilson bound a rounding error above 0%
+        grid.plot_rates(tmp_path / "success.png", {"rpt": ([1], [row])}, xlabel="demos", title="t")
+    finally:
+        os.umask(old)
+    assert {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()} == dict.fromkeys(
+        ["table.md", "table.json", "success.png"], 0o644)

@@ -196,3 +196,18 @@ def load_encoded_td(path):
     from rpt_torchrl.data.encoded import load_encoded
 
     return load_encoded(path)[0]
+
+
+def test_cli_finetune_method_act(synthetic_encoded, tmp_path, capsys):
+    from rpt_torchrl.cli import main
+
+    out = tmp_path / "act"
+    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "act", "--episodes", "4", "--epochs", "1",
+                 "--batch-size", "8", "--out", str(out), "--quiet"]) == 0
+    assert "fine-tuning (act" in capsys.readouterr().out
+    assert load_checkpoint(out)["method"] == "act"
+    # RPT still needs --init (a run or 'scratch'), and a peer refuses RPT's architecture options.
+    assert main(["finetune", "--data", str(synthetic_encoded), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "--init" in capsys.readouterr().err
+    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "diffusion", "--config", "hidden_dim=32",
+                 "--out", str(tmp_path / "y"), "--quiet"]) == 2

@@ -17,15 +17,21 @@ EXPERIMENTS = pathlib.Path(__file__).parents[1] / "experiments"
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline") / "pipe"
-    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet", *ALL_ARMS]) == 0
     return out
+
+
+ALL_ARMS = ("--arms", "rpt", "scratch", "act", "diffusion")
 
 
 @pytest.mark.slow
 def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     out = tiny_run
     report = json.loads((out / "report.json").read_text())
-    assert set(report["success_rate"]) == {"rpt", "scratch"}
+    assert report["arms"] == ["rpt", "scratch", "act", "diffusion"] and set(report["success_rate"]) == set(report["arms"])
+    for peer in ("act", "diffusion"):
+        assert json.loads((out / f"eval_{peer}" / "results.json").read_text())["method"] == peer
+        assert report["finetune"][peer]["finished"]
     for r in report["success_rate"].values():
         assert r["episodes"] == 6 and r["ci95"][0] <= r["rate"] <= r["ci95"][1]
     assert report["eval_seeds"][0] >= 1_000_000 and report["demos"] == 5
@@ -42,11 +48,12 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
         assert (out / name).exists(), name
     capsys.readouterr()
     # a second run finds every stage done
-    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet", *ALL_ARMS]) == 0
     again = json.loads((out / "report.json").read_text())
     assert again["success_rate"] == report["success_rate"]
     assert all(again["timings"][s]["skipped"] for s in ("collect pick", "vision (MAE)", "encode pick", "pretrain",
-                                                      "finetune rpt", "evaluate rpt"))
+                                                      "finetune rpt", "evaluate rpt", "finetune act",
+                                                      "evaluate diffusion"))
     assert again["total_seconds"] == pytest.approx(report["total_seconds"], rel=0.05)  # earlier times kept
     # the same --out with other settings is refused
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--seed", "1", "--quiet"]) == 2
@@ -147,3 +154,186 @@ def test_vision_pooling_experiment_on_the_tiny_run(tiny_run, tmp_path):
     assert meta["encoder"]["sha256"] == base["encoder"]["sha256"] and meta["latent_dim"] * 2 == base["latent_dim"]
     pretrain = load_checkpoint(ran["work"] / "pick" / "mean" / "pretrain" / "checkpoint.pt", kind="pretrain")
     assert pretrain["model_config"]["latent_dim"] == meta["latent_dim"]
+
+
+# --- the pipeline's bookkeeping and its report, without running the method ---
+
+import dataclasses  # noqa: E402
+
+from rpt_torchrl import pipeline  # noqa: E402
+from rpt_torchrl.identity import SettingsMismatchError  # noqa: E402
+
+
+class _FakeStages:
+    """Stand-ins for the stage functions: each writes what the next stage and the report read."""
+
+    def __init__(self, monkeypatch):
+        import rpt_torchrl.data
+        import rpt_torchrl.evaluate
+        import rpt_torchrl.train
+        import rpt_torchrl.train.finetune
+        import rpt_torchrl.train.importance
+        import rpt_torchrl.vision
+
+        self.calls: list[str] = []
+        self.fail: str | None = None
+        monkeypatch.setattr(rpt_torchrl.data, "collect", self._record("collect", self._mkdir))
+        monkeypatch.setattr(rpt_torchrl.vision, "pretrain_mae", self._record("vision", self._vision))
+        monkeypatch.setattr(rpt_torchrl.vision, "encode_dataset", self._record("encode", self._mkdir))
+        monkeypatch.setattr(rpt_torchrl.train, "pretrain", self._record("pretrain", self._training))
+        monkeypatch.setattr(rpt_torchrl.train.finetune, "finetune", self._record("finetune", self._training))
+        monkeypatch.setattr(rpt_torchrl.evaluate, "evaluate", self._record("evaluate", self._evaluate))
+        monkeypatch.setattr(rpt_torchrl.train.importance, "run_importance",
+                            lambda run: {"loss": {"intact": 0.1, "state": 0.2}})
+        monkeypatch.setattr(pipeline, "machine_description", lambda: "a test machine, 2 CPU cores")
+
+    def _record(self, name, make):
+        def stage(*args, **kwargs):
+            self.calls.append(name)
+            if name == self.fail:
+                raise KeyboardInterrupt  # the run is stopped here
+            return make(*args, **kwargs)
+        return stage
+
+    @staticmethod
+    def _mkdir(_, out, *args, **kwargs):
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
+
+    @staticmethod
+    def _vision(_, spec, *args, **kwargs):
+        pathlib.Path(spec).parent.mkdir(parents=True, exist_ok=True)
+        pathlib.Path(spec).write_bytes(b"encoder")
+
+    @staticmethod
+    def _training(_, out, **kwargs):
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
+        (pathlib.Path(out) / "summary.json").write_text(json.dumps({"finished": True, "validation": {
+            "masked_loss": 0.5, "mean_baseline": 1.0, "bc_loss": 0.1}}))
+
+    @staticmethod
+    def _evaluate(run, *, out, episodes, seed, **kwargs):
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
+        result = {"success_rate": 0.5, "ci95": [0.2, 0.8], "successes": episodes // 2, "episodes": episodes,
+                  "seeds": [seed, seed + episodes - 1]}
+        (pathlib.Path(out) / "results.json").write_text(json.dumps(result))
+        return result
+
+
+def test_a_stage_is_done_iff_its_record_holds_the_same_settings(tmp_path, monkeypatch):
+    fake = _FakeStages(monkeypatch)
+    out = tmp_path / "pipe"
+    first = pipeline.run_pipeline(out, progress=False)
+    everything = ["collect", "collect", "vision", "encode", "encode", "pretrain", "finetune", "finetune",
+                  "evaluate", "evaluate"]
+    assert fake.calls == everything
+    assert not any(t["skipped"] for t in first["timings"].values())
+    record = json.loads((out / "vision" / "stage.json").read_text())
+    assert record["stage"] == "vision (MAE)" and record["settings"]["mae.seed"] == 0
+    # a finished pipeline: the rerun redoes nothing and reports the same
+    fake.calls.clear()
+    again = pipeline.run_pipeline(out, progress=False)
+    assert fake.calls == []
+    assert all(t["skipped"] for t in again["timings"].values())
+    assert again["success_rate"] == first["success_rate"]
+    assert [t["seconds"] for t in again["timings"].values()] == [t["seconds"] for t in first["timings"].values()]
+    # other settings in the same directory are refused, naming the field
+    with pytest.raises(SettingsMismatchError, match=r"vision \(MAE\)'\) was made with other settings "
+                                                    r"\(mae\.seed: recorded 0, asked 1\)"):
+        pipeline.run_pipeline(out, seed=1, progress=False)
+    assert fake.calls == []
+
+
+def test_a_stopped_pipeline_resumes_at_the_stage_it_stopped_in(tmp_path, monkeypatch):
+    fake = _FakeStages(monkeypatch)
+    fake.fail = "finetune"
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_pipeline(tmp_path, progress=False)
+    assert not (tmp_path / "finetune_rpt" / "stage.json").exists()
+    fake.calls.clear()
+    fake.fail = None
+    report = pipeline.run_pipeline(tmp_path, progress=False)
+    assert fake.calls == ["finetune", "finetune", "evaluate", "evaluate"]
+    assert [n for n, t in report["timings"].items() if not t["skipped"]] == [
+        "finetune rpt", "finetune scratch", "evaluate rpt", "evaluate scratch"]
+
+
+def test_a_run_from_before_stage_records_resumes_without_training_its_encoder_again(tmp_path, monkeypatch):
+    fake = _FakeStages(monkeypatch)
+    pipeline.run_pipeline(tmp_path, progress=False)
+    vision = json.loads((tmp_path / "vision" / "stage.json").read_text())["settings"]
+    for record in tmp_path.glob("**/stage.json"):
+        record.unlink()
+    # the old vision guard: the settings themselves, the MAE fields nested
+    mae = {k.removeprefix("mae."): v for k, v in vision.items() if k.startswith("mae.")}
+    (tmp_path / "vision" / "stage.json").write_text(json.dumps({"mae": mae, "data": vision["data"]}))
+    fake.calls.clear()
+    pipeline.run_pipeline(tmp_path, progress=False)
+    assert "vision" not in fake.calls and fake.calls.count("finetune") == 2
+
+
+def _report(**changes):
+    report = {
+        "preset": "tiny", "task": "pick", "demos": 5, "pretrain_tasks": ["pick", "bin_pick"],
+        "pretrain_episodes": {"pick": 120, "bin_pick": 120}, "encoder": "runs/p/vision/encoder.pt", "chunk_size": 8,
+        "success_rate": {"rpt": {"rate": 0.5, "ci95": [0.2, 0.8], "successes": 3, "episodes": 6},
+                         "scratch": {"rate": 0.0, "ci95": [2.8e-17, 0.39], "successes": 0, "episodes": 6}},
+        "eval_seeds": [1_000_000, 1_000_005], "train_seed": 0,
+        "pretrain": {"validation": {"masked_loss": 0.5, "mean_baseline": 1.0}}, "finetune": {},
+        "input_importance": {}, "timings": {"collect pick": {"seconds": 3.0, "skipped": False}},
+        "total_seconds": 3.0, "preset_settings": dataclasses.asdict(pipeline.PRESETS["tiny"]),
+        "machine": "a test machine", "command": "rpt-torchrl pipeline --preset tiny --task pick --out runs/p",
+    }
+    return report | changes
+
+
+def test_the_report_names_the_actual_chunk_size_and_the_episodes_plainly():
+    text = pipeline._markdown(_report())
+    assert "each 8-action chunk open loop" in text and "16-action" not in text
+    assert "- pre-training data: pick 120, bin_pick 120 episodes" in text
+    assert "{" not in text
+
+
+def test_a_zero_success_rate_is_drawn_and_labelled():
+    ax = pipeline.success_figure(_report()).axes[0]
+    assert [t.get_text() for t in ax.texts] == ["50%", "0%"]
+    (markers,) = [line for line in ax.lines if line.get_marker() == "D"]  # not the error bars' caps
+    assert list(markers.get_ydata()) == [0.5, 0.0] and not markers.get_clip_on()
+
+
+def test_curve_titles_are_short_and_fit_the_image():
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from rpt_torchrl.viz.curves import curves_figure
+
+    long_path = "/work/" + "a-very-long-directory-name/" * 4 + "pretrain"
+    fig = curves_figure({"train": ([0, 1], [1.0, 0.5])},
+                        title=f"fine-tuning ({long_path}, trainable=all, with a few more words to wrap)")
+    title = fig.axes[0].title
+    assert "/work" not in title.get_text() and "(pretrain, trainable=all" in title.get_text()
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    box = title.get_window_extent(renderer)
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height
+
+
+def test_report_and_plot_files_get_the_usual_mode(tmp_path):
+    import numpy as np
+
+    from rpt_torchrl.viz import plot_curves, save_gif, save_png
+
+    old = os.umask(0o022)
+    try:
+        pipeline.write_report(_report(), tmp_path)
+        plot_curves({"train": ([0, 1], [1.0, 0.5])}, tmp_path / "curves.png")
+        save_png(np.zeros((4, 4, 3), np.uint8), tmp_path / "sheet.png")
+        save_gif(np.zeros((2, 4, 4, 3), np.uint8), tmp_path / "episode.gif")
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == dict.fromkeys(["report.json", "report.md", "success.png", "curves.png", "sheet.png",
+                                   "episode.gif"], 0o644)
+
+
+def test_every_task_has_collection_seeds():
+    from rpt_torchrl.envs import TASKS
+
+    assert set(pipeline.TASK_SEEDS) == set(TASKS)

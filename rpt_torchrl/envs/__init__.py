@@ -4,9 +4,16 @@ Rendering needs a headless GL backend chosen before dm_control loads MuJoCo's GL
 this package does that (EGL, else OSMesa; a ``MUJOCO_GL`` you set wins).
 """
 
+import warnings
+
 from rpt_torchrl._rendering import select_rendering_backend
 
 select_rendering_backend()
+
+with warnings.catch_warnings():
+    # dm_control.composer turns every DeprecationWarning on for the whole process when it is
+    # imported (warnings.simplefilter("always", DeprecationWarning)); keep the user's filters.
+    import dm_control.composer  # noqa: E402,F401
 
 from rpt_torchrl.envs.make import make_env  # noqa: E402
 from rpt_torchrl.envs.robot import FRANKA_XML, HOME_QPOS, FrankaArm  # noqa: E402

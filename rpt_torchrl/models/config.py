@@ -137,28 +137,69 @@ class RPTConfig:
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
-    """Turns ``["hidden_dim=64", "cameras=hand,left"]`` into typed ``RPTConfig`` changes."""
+    """Turns ``--config`` pairs into typed :class:`RPTConfig` changes.
+
+    Args:
+        pairs: ``NAME=VALUE`` strings; ``cameras`` and the tuple fields take comma-separated
+            values, booleans ``true``/``false``, ``modality_weights`` also ``none``.
+
+    Returns:
+        ``{field: value}`` to pass to :class:`RPTConfig`.
+
+    Raises:
+        ValueError: naming the pair, the field and the type it takes.
+
+    Examples:
+        >>> parse_overrides(["hidden_dim=64", "cameras=hand,left", "mask_ratio_range=0.4,0.9"])
+        {'hidden_dim': 64, 'cameras': ('hand', 'left'), 'mask_ratio_range': (0.4, 0.9)}
+        >>> parse_overrides(["hidden_dim=abc"])
+        Traceback (most recent call last):
+        ...
+        ValueError: --config hidden_dim=abc: hidden_dim takes an int, e.g. hidden_dim=192.
+    """
     fields = {f.name: f for f in dataclasses.fields(RPTConfig)}
+    defaults = RPTConfig()
     out: dict[str, Any] = {}
     for pair in pairs:
         name, sep, text = pair.partition("=")
         name = name.strip().replace("-", "_")
         if not sep or name not in fields:
             raise ValueError(f"--config {pair!r}: expected NAME=VALUE with NAME one of {sorted(fields)}.")
-        default = getattr(RPTConfig(), name)
-        text = text.strip()
-        if name in ("cameras",):
-            out[name] = tuple(t for t in text.split(",") if t)
-        elif name in ("mask_ratio_range", "modality_weights"):
-            out[name] = None if text.lower() == "none" else tuple(float(t) for t in text.split(","))
-        elif isinstance(default, bool):
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(f"--config {pair!r}: {name} takes true or false.")
-            out[name] = text.lower() in ("true", "1")
-        elif isinstance(default, float):
-            out[name] = float(text)
-        elif isinstance(default, int) or name == "latent_dim":
-            out[name] = int(text)
-        else:
-            out[name] = text
+        out[name] = _parse_field(name, text.strip(), getattr(defaults, name), pair=pair)
     return out
+
+
+def _parse_field(name: str, text: str, default: Any, *, pair: str) -> Any:
+    """One ``--config`` value as the type of ``RPTConfig.<name>``; a bad one names the field and its type."""
+    if name == "cameras":
+        return tuple(t for t in text.split(",") if t)
+    if isinstance(default, bool):
+        kind, example, parse = "true or false", "true", _parse_bool
+    elif name == "mask_ratio_range":
+        kind, example, parse = "two comma-separated floats", "0.7,0.9", _parse_floats
+    elif name == "modality_weights":
+        kind, example, parse = "comma-separated floats or none", "1,1,1,1,1", _parse_optional_floats
+    elif isinstance(default, float):
+        kind, example, parse = "a float", default, float
+    elif isinstance(default, int) or name == "latent_dim":
+        kind, example, parse = "an int", default if default is not None else 384, int
+    else:
+        return text
+    try:
+        return parse(text)
+    except ValueError:
+        raise ValueError(f"--config {pair}: {name} takes {kind}, e.g. {name}={example}.") from None
+
+
+def _parse_bool(text: str) -> bool:
+    if text.lower() not in ("true", "false", "1", "0"):
+        raise ValueError(text)
+    return text.lower() in ("true", "1")
+
+
+def _parse_floats(text: str) -> tuple[float, ...]:
+    return tuple(float(t) for t in text.split(","))
+
+
+def _parse_optional_floats(text: str) -> tuple[float, ...] | None:
+    return None if text.lower() == "none" else _parse_floats(text)

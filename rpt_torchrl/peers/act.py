@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules.models import ACTModel
@@ -24,7 +24,7 @@ from torchrl.objectives import ACTLoss, LossModule
 from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
 from rpt_torchrl.keys import read_keys
 from rpt_torchrl.models.actor import CONTEXT_FIX
-from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid
+from rpt_torchrl.peers.inputs import PeerChunkActor, PeerInputs, check_positive, hold_last_valid
 
 
 
@@ -138,7 +138,7 @@ class ACTChunkNet(nn.Module):
         return self.inputs.denormalize_actions(standardized)
 
 
-class ACTChunkActor(TensorDictModuleBase):
+class ACTChunkActor(PeerChunkActor):
     """The TensorDict actor of :class:`ACTChunkNet`: reads RPT's context, writes RPT's chunk.
 
     Reads the windows at ``latent_key`` and ``state_key`` (their last step) and writes the
@@ -168,23 +168,11 @@ class ACTChunkActor(TensorDictModuleBase):
 
     def __init__(self, net: ACTChunkNet, *, latent_key: NestedKey = CONTEXT_LATENT_KEY,
                  state_key: NestedKey = CONTEXT_STATE_KEY, chunk_key: NestedKey = CHUNK_KEY) -> None:
-        super().__init__()
-        self.net = net
-        self.in_keys = [latent_key, state_key]
-        self.out_keys = [chunk_key]
-
-    @property
-    def chunk_size(self) -> int:
-        return self.net.chunk_size
+        super().__init__(net, latent_key=latent_key, state_key=state_key, chunk_key=chunk_key)
 
     @property
     def config(self) -> ACTConfig:
         return self.net.config
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        latent, state = read_keys(tensordict, self.in_keys, owner=type(self).__name__, fix=CONTEXT_FIX)
-        tensordict.set(self.out_keys[0], self.net(latent, state))
-        return tensordict
 
 
 class _PadMaskedACT(nn.Module):

@@ -18,7 +18,6 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import DiffusionActor
@@ -27,7 +26,7 @@ from torchrl.objectives import DiffusionBCLoss, LossModule
 from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
 from rpt_torchrl.keys import read_keys
 from rpt_torchrl.models.actor import CONTEXT_FIX
-from rpt_torchrl.peers.inputs import PeerInputs, check_positive, hold_last_valid
+from rpt_torchrl.peers.inputs import PeerChunkActor, PeerInputs, check_positive, hold_last_valid
 
 
 MAX_TERMINAL_ALPHA_BAR = 0.01
@@ -245,7 +244,7 @@ class DiffusionChunkNet(nn.Module):
         return self.inputs.denormalize_actions(flat.unflatten(-1, (self.chunk_size, self.inputs.action_dim)))
 
 
-class DiffusionChunkActor(TensorDictModuleBase):
+class DiffusionChunkActor(PeerChunkActor):
     """The TensorDict actor of :class:`DiffusionChunkNet`: reads RPT's context, writes RPT's chunk.
 
     Reads the windows at ``latent_key`` and ``state_key`` (their last step) and writes a
@@ -275,23 +274,11 @@ class DiffusionChunkActor(TensorDictModuleBase):
 
     def __init__(self, net: DiffusionChunkNet, *, latent_key: NestedKey = CONTEXT_LATENT_KEY,
                  state_key: NestedKey = CONTEXT_STATE_KEY, chunk_key: NestedKey = CHUNK_KEY) -> None:
-        super().__init__()
-        self.net = net
-        self.in_keys = [latent_key, state_key]
-        self.out_keys = [chunk_key]
-
-    @property
-    def chunk_size(self) -> int:
-        return self.net.chunk_size
+        super().__init__(net, latent_key=latent_key, state_key=state_key, chunk_key=chunk_key)
 
     @property
     def config(self) -> DiffusionConfig:
         return self.net.config
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        latent, state = read_keys(tensordict, self.in_keys, owner=type(self).__name__, fix=CONTEXT_FIX)
-        tensordict.set(self.out_keys[0], self.net(latent, state))
-        return tensordict
 
 
 class DiffusionChunkLoss(LossModule):

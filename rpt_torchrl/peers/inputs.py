@@ -12,10 +12,12 @@ from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from rpt_torchrl.keys import ACTION_DIM, STATE_DIM
+from rpt_torchrl.keys import ACTION_DIM, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM, read_keys
+from rpt_torchrl.models.actor import CONTEXT_FIX
 from rpt_torchrl.models.normalization import Standardizer
 
 STATISTICS = ("latent", "state", "action")
@@ -141,3 +143,44 @@ class PeerInputs(nn.Module):
     def extra_repr(self) -> str:
         return (f"latent_dim={self.latent_dim}, n_cams={self.n_cams}, state_dim={self.state_dim}, "
                 f"action_dim={self.action_dim}")
+
+
+class PeerChunkActor(TensorDictModuleBase):
+    """The TensorDict side of a peer's network: current latents and state in, the absolute chunk out.
+
+    ``net`` is a peer network (:class:`~rpt_torchrl.peers.ACTChunkNet`,
+    :class:`~rpt_torchrl.peers.DiffusionChunkNet`) mapping ``(latent [B, T, n_cams, D],
+    state [B, T, 8])`` to ``[B, H, 8]`` absolute joint targets; it reads the last step only.
+    :class:`~rpt_torchrl.peers.ACTChunkActor` and :class:`~rpt_torchrl.peers.DiffusionChunkActor`
+    name the method.
+
+    Args:
+        net: the peer network.
+
+    Keyword Args:
+        latent_key: the context's latents. Defaults to ``("context", "latent")``.
+        state_key: the context's states. Defaults to ``("context", "state")``.
+        chunk_key: where the chunk is written. Defaults to ``("vla_action", "chunk")``.
+    """
+
+    method: str | None = None
+
+    def __init__(self, net: nn.Module, *, latent_key: NestedKey = CONTEXT_LATENT_KEY,
+                 state_key: NestedKey = CONTEXT_STATE_KEY, chunk_key: NestedKey = CHUNK_KEY) -> None:
+        super().__init__()
+        self.net = net
+        self.in_keys = [latent_key, state_key]
+        self.out_keys = [chunk_key]
+
+    @property
+    def chunk_size(self) -> int:
+        return self.net.chunk_size
+
+    @property
+    def config(self):
+        return self.net.config
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        latent, state = read_keys(tensordict, self.in_keys, owner=type(self).__name__, fix=CONTEXT_FIX)
+        tensordict.set(self.out_keys[0], self.net(latent, state))
+        return tensordict

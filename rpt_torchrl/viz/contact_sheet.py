@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import os
 import pathlib
-import tempfile
 from collections.abc import Mapping
 
 import numpy as np
+
+from rpt_torchrl.atomic import write_atomic
 
 
 def contact_sheet(frames: Mapping[str, np.ndarray], *, columns: int = 8, gap: int = 2) -> np.ndarray:
@@ -40,19 +41,14 @@ def contact_sheet(frames: Mapping[str, np.ndarray], *, columns: int = 8, gap: in
 
 
 def save_png(image: np.ndarray, path: str | os.PathLike) -> pathlib.Path:
-    """Writes a uint8 RGB image as PNG, atomically (a temporary file, then a rename)."""
+    """Writes a uint8 RGB image as PNG, atomically, with the usual file mode (see :mod:`rpt_torchrl.atomic`).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> save_png(np.zeros((4, 4, 3), np.uint8), pathlib.Path(tempfile.mkdtemp()) / "a.png").stat().st_size > 0
+        True
+    """
     from PIL import Image
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png.tmp")
-    os.close(fd)
-    try:
-        Image.fromarray(np.asarray(image, np.uint8)).save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
+    return write_atomic(path, lambda f: Image.fromarray(np.asarray(image, np.uint8)).save(f, format="PNG"),
+                        binary=True)

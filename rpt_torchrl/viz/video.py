@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import os
 import pathlib
-import tempfile
 from collections.abc import Mapping
 
 import numpy as np
 
+from rpt_torchrl.atomic import write_atomic
 from rpt_torchrl.keys import CONTROL_HZ
 
 
@@ -34,15 +34,6 @@ def save_gif(video: np.ndarray, path: str | os.PathLike, *, fps: int = CONTROL_H
     """
     from PIL import Image
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     frames = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in video]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".gif.tmp")
-    os.close(fd)
-    try:
-        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return write_atomic(path, lambda f: frames[0].save(f, format="GIF", save_all=True, append_images=frames[1:],
+                                                       duration=int(1000 / fps), loop=0), binary=True)
