@@ -319,3 +319,144 @@ class TestSideCameras:
                     width = (self.pixel(base.physics, camera, point + sideways, 64)
                              - self.pixel(base.physics, camera, point - sideways, 64))[0]
                     assert width >= 4, (task, camera, point, width)
+
+
+def _fingerprint(td) -> dict[str, str]:
+    """sha256 (16 hex digits) of every tensor's bytes, keys and dtypes, in three groups."""
+    import hashlib
+
+    hashes = {group: hashlib.sha256() for group in ("image", "state", "outcome")}
+    for key in sorted(td.keys(True, True), key=str):
+        tensor = td.get(key).contiguous()
+        if "image" in key:
+            group = "image"
+        elif key[-1] in ("reward", "success", "done", "terminated", "truncated"):
+            group = "outcome"
+        else:
+            group = "state"
+        hashes[group].update(repr((key, str(tensor.dtype), tuple(tensor.shape))).encode())
+        hashes[group].update(tensor.numpy().tobytes())
+    return {group: h.hexdigest()[:16] for group, h in hashes.items()}
+
+
+IDENTITY_ROLLOUTS = {
+    # task: (seed, rollout steps, episode limit): resets inside each rollout, the expert
+    # succeeds in the first episode of each.
+    "pick": (0, 135, 45),
+    "bin_pick": (0, 50, 40),
+    "stack": (0, 70, 70),
+}
+
+
+def _identity_rollout(task: str, **env_kwargs):
+    """The seeded noisy-expert rollout that :class:`TestFastPathIsIdentical` fingerprints."""
+    from rpt_torchrl.expert import DEFAULT_NOISE, ScriptedExpert
+
+    seed, steps, limit = IDENTITY_ROLLOUTS[task]
+    env = make_env(task, cameras=CAMERAS, image_size=32, seed=seed, max_steps=limit, **env_kwargs)
+    try:
+        return env.rollout(steps, ScriptedExpert(task, noise=DEFAULT_NOISE, seed=seed), break_when_any_done=False)
+    finally:
+        env.close()
+
+
+@functools.cache
+def _fast_rollout(task: str):
+    """:func:`_identity_rollout` with make_env's defaults, computed once per test session."""
+    return _identity_rollout(task)
+
+
+def _software_stack() -> tuple[str, ...]:
+    """What the stored digests depend on: MuJoCo, the CPU architecture and the GL renderer."""
+    import platform
+
+    import mujoco
+    from OpenGL import GL
+
+    env = make_env("pick", cameras=("left",), image_size=8)  # held: its physics owns the GL context
+    try:
+        with env.base_env._env.physics.contexts.gl.make_current() as ctx:
+            strings = [ctx.call(GL.glGetString, name) for name in (GL.GL_RENDERER, GL.GL_VERSION)]
+    finally:
+        env.close()
+    return mujoco.__version__, platform.machine(), *(s.decode() if s else "unknown GL" for s in strings)
+
+
+class TestFastPathIsIdentical:
+    """The faster env (one reused camera per view, one physics reset across episodes, the ramp
+    computed once per control step) gives bit-identical episodes to the code before it."""
+
+    # Computed with the code before the speed-up (rendering through physics.render, recompiling
+    # at every reset, the ramp per substep) on REFERENCE_STACK: _fingerprint(_identity_rollout(task)).
+    REFERENCE_STACK = ("4.1.0", "x86_64", "llvmpipe (LLVM 15.0.6, 256 bits)", "4.5 (Compatibility Profile) Mesa 22.3.6")
+    REFERENCE = {
+        "bin_pick": {"image": "0e1300d80a4e2f0f", "state": "2aec994b680d59cd", "outcome": "5c0ccd8f6f7b96c7"},
+        "pick": {"image": "f3f8c3d6bac5302e", "state": "82887dc1647f7d1a", "outcome": "c749871c304ed84c"},
+        "stack": {"image": "ffe74afaa75013cf", "state": "0f8621e5f5289394", "outcome": "2772a0d956191343"},
+    }
+
+    @pytest.mark.parametrize("task", sorted(IDENTITY_ROLLOUTS))
+    def test_rollout_matches_the_reference_of_the_code_before(self, task):
+        stack = _software_stack()
+        if stack != self.REFERENCE_STACK:
+            pytest.skip(f"reference digests are from {self.REFERENCE_STACK}; this machine has {stack}")
+        td = _fast_rollout(task)
+        assert td["next", "success"].any() and td["next", "done"].any()  # the rollout covers both
+        assert _fingerprint(td) == self.REFERENCE[task]
+
+    def test_uncached_and_recompiling_path_gives_the_same_rollout(self):
+        fast = _fast_rollout("pick")
+        slow = _identity_rollout("pick", cache_cameras=False, recompile_every_episode=True)
+        assert set(fast.keys(True, True)) == set(slow.keys(True, True))
+        for key in fast.keys(True, True):
+            assert torch.equal(fast[key], slow[key]), key
+
+    @pytest.mark.parametrize("recompile", [False, True])
+    def test_cached_camera_matches_a_fresh_render(self, recompile):
+        # The hand camera moves with the arm; resets every 12 steps (a new physics each time
+        # with recompile=True, so the cached camera must follow it).
+        from rpt_torchrl.expert import ScriptedExpert
+
+        env = make_env("pick", cameras=CAMERAS, image_size=32, seed=5, max_steps=12,
+                       recompile_every_episode=recompile)
+        expert = ScriptedExpert("pick")
+        td = env.reset()
+        task = env.base_env._env.task
+        physics_ids = set()
+        hand_moved = False
+        for step in range(30):
+            physics = env.base_env._env.physics
+            physics_ids.add(id(physics.data))
+            for cam in CAMERAS:
+                fresh = physics.render(32, 32, camera_id=task._camera_element(cam).full_identifier)
+                assert np.array_equal(td[image_key(cam)].numpy(), fresh), (step, cam)
+            previous = td[image_key("hand")].clone()
+            td = env.step_mdp(env.step(expert(td)))
+            hand_moved |= not torch.equal(previous, td[image_key("hand")])
+        assert hand_moved
+        assert (len(physics_ids) > 1) == recompile
+
+    def test_ramp_rows_are_the_per_substep_formula_bit_for_bit(self):
+        env = make_env("pick", from_pixels=False, seed=0)
+        td = env.reset()
+        task = env.base_env._env.task
+        ctrl = env.base_env._env.physics.data.ctrl
+        action = torch.tensor([*(HOME_QPOS + 0.3), 0.02], dtype=torch.float32)
+        env.step(td.set("action", action))
+        start, target = task._step_start_target, task._applied_target
+        n = task.physics_steps_per_control_step
+        for k in range(1, n + 1):  # what before_substep computed before the ramp was precomputed
+            alpha = min(k / n, 1.0)
+            assert np.array_equal(task._ctrl_ramp[k - 1], start + alpha * (target - start)), k
+        assert np.array_equal(ctrl[:8], task._ctrl_ramp[-1])  # the last substep's ctrl was written
+
+    def test_reset_restores_contacts_a_failed_placement_left_off(self):
+        env = make_env("pick", from_pixels=False, seed=0)
+        env.reset()
+        model = env.base_env._env.physics.model
+        compiled = model.geom_contype.copy(), model.geom_conaffinity.copy()
+        # What PropPlacer leaves behind when it gives up: unplaced props with contacts off.
+        model.geom_contype[-1] = model.geom_conaffinity[-1] = 0
+        env.reset()
+        assert np.array_equal(model.geom_contype, compiled[0])
+        assert np.array_equal(model.geom_conaffinity, compiled[1])

@@ -43,6 +43,7 @@ def make_env(
     from_pixels: bool = True,
     device: torch.device | str = "cpu",
     max_steps: int | None = None,
+    recompile_every_episode: bool = False,
     **task_kwargs,
 ):
     """Builds an RPT task (``pick``, ``bin_pick``, ``stack``, ``destack``) as a TorchRL env.
@@ -67,8 +68,13 @@ def make_env(
         from_pixels: ``False`` renders nothing (fast expert runs, RL from state).
         device: device of the output tensors.
         max_steps: episode limit in control steps; ``None`` takes the task's default.
+        recompile_every_episode: recompile the MJCF into a new physics (and GL context) at
+            every reset, as composer does by default. The tasks never edit their MJCF after
+            construction, so by default the one physics is reset instead: the same episodes,
+            about 0.5 s less per reset with cameras. Pass ``True`` if you edit the task's MJCF
+            between episodes.
         **task_kwargs: passed to the composer task (e.g. ``num_cubes`` for pick,
-            ``arm_start_noise``).
+            ``arm_start_noise``, ``cache_cameras``).
 
     Returns:
         A :class:`~torchrl.envs.TransformedEnv`: the :class:`~rpt_torchrl.envs.ComposerWrapper`
@@ -104,6 +110,7 @@ def make_env(
         random_state=seed,
         strip_singleton_obs_buffer_dim=True,
         raise_exception_on_physics_error=True,
+        recompile_mjcf_every_episode=recompile_every_episode,
     )
     key_map = {"state": STATE_KEY, "success": SUCCESS_KEY}
     key_map.update({name: (PRIVILEGED, name) for name in _PRIVILEGED_OBSERVABLES})

@@ -12,6 +12,7 @@ from dm_control.composer.observation import observable
 from dm_env import specs
 
 from rpt_torchrl.envs.arena import TableArena
+from rpt_torchrl.envs.camera import CachedMJCFCamera
 from rpt_torchrl.envs.props import Prop
 from rpt_torchrl.envs.robot import (
     GRIPPER_OPEN,
@@ -80,6 +81,9 @@ class FrankaTask(composer.Task, abc.ABC):
         arm_start_noise: half-width (rad) of the uniform noise added to the home pose.
         end_after_success: end the episode (``terminated``) once success has held for this
             many consecutive control steps; ``None`` runs every episode to its time limit.
+        cache_cameras: render each camera through one reused ``engine.Camera``
+            (:class:`~rpt_torchrl.envs.camera.CachedMJCFCamera`, ~40% faster per frame, same
+            pixels); ``False`` builds one per frame as ``MJCFCamera`` does (for benchmarks).
     """
 
     def __init__(
@@ -90,6 +94,7 @@ class FrankaTask(composer.Task, abc.ABC):
         image_size: int = 128,
         arm_start_noise: float = 0.1,
         end_after_success: int | None = None,
+        cache_cameras: bool = True,
     ) -> None:
         if end_after_success is not None and end_after_success < 1:
             raise ValueError(f"end_after_success must be >= 1 or None; got {end_after_success}.")
@@ -105,10 +110,15 @@ class FrankaTask(composer.Task, abc.ABC):
         self._arm_start_noise = float(arm_start_noise)
         self._cameras = tuple(cameras)
         self._image_size = int(image_size)
+        self._cache_cameras = bool(cache_cameras)
         self._applied_target = np.concatenate([HOME_QPOS, [GRIPPER_OPEN]])
         self._step_start_target = self._applied_target.copy()
         self._substep = 0
+        self._ctrl_ramp = np.empty((0, 8))  # [n, 8] ctrl per substep, made by before_step
+        self._ctrl: np.ndarray | None = None  # physics.data.ctrl of the step in progress
+        self._ctrl_index: slice | np.ndarray = slice(0, 8)
         self._state_cache: tuple[float, SceneState] | None = None
+        self._compiled_contacts: tuple[np.ndarray, np.ndarray] | None = None
         self._initial_object_pos = np.zeros((len(self._objects), 3))
         self._task_observables = self._build_observables()
 
@@ -153,8 +163,9 @@ class FrankaTask(composer.Task, abc.ABC):
             "goal_pos": observable.Generic(lambda p: self.goal_position(p).astype(np.float32)),
             "success": observable.Generic(lambda p: np.array([self.is_success(p)], dtype=bool)),
         }
+        camera_observable = CachedMJCFCamera if self._cache_cameras else observable.MJCFCamera
         for cam in self._cameras:
-            obs[f"image_{cam}"] = observable.MJCFCamera(
+            obs[f"image_{cam}"] = camera_observable(
                 self._camera_element(cam), height=self._image_size, width=self._image_size
             )
         for item in obs.values():
@@ -188,21 +199,56 @@ class FrankaTask(composer.Task, abc.ABC):
             action - self._step_start_target, -max_delta, max_delta
         )
         self._substep = 0
+        # The whole ramp of this control step at once: row k-1 is the ctrl of substep k, with
+        # the same float64 operations per element as ``start + alpha * (target - start)`` with
+        # alpha = min(k / n, 1), so the values are bit-identical; n is read from the MJCF once
+        # per control step rather than at each substep.
+        n = self.physics_steps_per_control_step
+        alpha = np.minimum(np.arange(1, n + 1) / n, 1.0)
+        start = self._step_start_target
+        self._ctrl_ramp = start + alpha[:, None] * (self._applied_target - start)
+        # Where ``physics.bind(actuators).ctrl = row`` writes, looked up once per control step.
+        ids = np.asarray(physics.bind(self._robot.actuators).element_id)
+        contiguous = np.array_equal(ids, np.arange(ids[0], ids[0] + len(ids)))
+        self._ctrl_index = slice(int(ids[0]), int(ids[0]) + len(ids)) if contiguous else ids
+        self._ctrl = physics.data.ctrl
 
     def before_substep(self, physics, action, random_state):
-        self._substep += 1
-        alpha = min(self._substep / self.physics_steps_per_control_step, 1.0)
-        ctrl = self._step_start_target + alpha * (self._applied_target - self._step_start_target)
-        physics.bind(self._robot.actuators).ctrl = ctrl
+        self._substep = k = self._substep + 1
+        ramp = self._ctrl_ramp
+        if k <= len(ramp):
+            ctrl = ramp[k - 1]
+        else:  # a substep the ramp does not cover (no before_step, or more than n substeps)
+            alpha = min(k / self.physics_steps_per_control_step, 1.0)
+            ctrl = self._step_start_target + alpha * (self._applied_target - self._step_start_target)
+            physics.bind(self._robot.actuators).ctrl = ctrl
+            return
+        # What the binding's setter does for ctrl: write the row, mark the physics dirty (the
+        # next read of a derived quantity, e.g. a site's xpos, then runs mj_forward as before).
+        self._ctrl[self._ctrl_index] = ctrl
+        physics.mark_as_dirty()
 
     # ------------------------------------------------------------------ episodes
+    def after_compile(self, physics, random_state):
+        # The contact flags as compiled. The prop placer zeroes the flags of the props it has
+        # not placed yet and leaves them so when it gives up (EpisodeInitializationError, then
+        # composer retries the reset): with the physics reused across episodes (make_env's
+        # default) the retry would cache and keep the zeros, so each episode restores these.
+        self._compiled_contacts = (
+            np.array(physics.model.geom_contype), np.array(physics.model.geom_conaffinity)
+        )
+
     def initialize_episode(self, physics, random_state):
+        if self._compiled_contacts is not None:
+            physics.model.geom_contype[:], physics.model.geom_conaffinity[:] = self._compiled_contacts
         noise = random_state.uniform(-self._arm_start_noise, self._arm_start_noise, size=7)
         low, high = self._robot.action_low[:7], self._robot.action_high[:7]
         arm_q = np.clip(HOME_QPOS + noise, low, high)
         self._robot.set_configuration(physics, arm_q, GRIPPER_OPEN)
         self._applied_target = np.concatenate([arm_q, [GRIPPER_OPEN]])
         self._step_start_target = self._applied_target.copy()
+        # The last episode's ramp (and maybe physics) is not this one's: before_step makes both.
+        self._ctrl_ramp, self._ctrl = np.empty((0, 8)), None
         self._place_objects(physics, random_state)
         for obj, rgb in zip(self._objects, self._colours(physics, random_state)):
             physics.bind(obj.geom).rgba = (*rgb, 1.0)
