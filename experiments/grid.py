@@ -114,12 +114,19 @@ def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
 def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike, run: pathlib.Path, task: str,
                    episodes: int, epochs: int, eval_episodes: int, trainable: str = "all",
                    config: Sequence[str] = (), workers: int = 1, temporal_ensemble: float | None = None,
-                   mask_past: Sequence[str] = ()) -> list[Step]:
-    """Fine-tune (resuming a stopped run) then evaluate on ``eval_episodes`` unseen layouts."""
+                   mask_past: Sequence[str] = (), method: str = "rpt", seed: int = 0,
+                   lr: float | None = None) -> list[Step]:
+    """Fine-tune (resuming a stopped run) then evaluate on ``eval_episodes`` unseen layouts (none if 0).
+
+    ``method`` ``"act"`` / ``"diffusion"``: a peer (``init`` and ``trainable`` do not apply;
+    ``config`` sets its ``ACTConfig`` / ``DiffusionConfig`` fields).
+    """
     checkpoint = run / "finetune" / "checkpoint.pt"
-    fine = ["rpt-torchrl", "finetune", "--data", *map(str, data), "--init", str(init), "--episodes", str(episodes),
-            "--epochs", str(epochs), "--trainable", trainable, "--out", str(run / "finetune"), "--threads", "1",
-            "--quiet"]
+    arm = ["--init", str(init), "--trainable", trainable] if method == "rpt" else ["--method", method]
+    fine = ["rpt-torchrl", "finetune", "--data", *map(str, data), *arm, "--episodes", str(episodes),
+            "--epochs", str(epochs), "--seed", str(seed), "--out", str(run / "finetune"), "--threads", "1", "--quiet"]
+    if lr is not None:
+        fine += ["--lr", str(lr)]
     if config:
         fine += ["--config", *config]
     if mask_past:
@@ -133,8 +140,10 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
         evaluate += ["--temporal-ensemble", str(temporal_ensemble)]
     # a point linked to the pipeline's own evaluation is never re-evaluated into the pipeline run
     linked = (run / "eval").is_symlink()
-    return [Step(fine, run / "finetune" / "summary.json"),
-            Step(evaluate, run / "eval" / "results.json", min_episodes=None if linked else eval_episodes)]
+    steps = [Step(fine, run / "finetune" / "summary.json")]
+    if eval_episodes:
+        steps.append(Step(evaluate, run / "eval" / "results.json", min_episodes=None if linked else eval_episodes))
+    return steps
 
 
 def pretrain_step(*, data: Sequence[str | os.PathLike], run: pathlib.Path, epochs: int,
@@ -351,14 +360,17 @@ def trunk_overrides(pretrain: pathlib.Path) -> list[str]:
 
 def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, init: str, task: str, demos: int,
                        epochs: int, eval_episodes: int, trainable: str = "all",
-                       temporal_ensemble: float | None = None, mask_past: Sequence[str] = ()) -> bool:
+                       temporal_ensemble: float | None = None, mask_past: Sequence[str] = (), seed: int = 0) -> bool:
     """Links the pipeline's own fine-tuning + evaluation as this point when they are the same run.
 
-    Same init, task, demonstrations, epochs, full fine-tuning and evaluation (episodes,
-    execution): the pipeline already measured this point, so it is not trained twice.
+    Same arm (``init``: ``rpt``, ``scratch`` or a peer the pipeline ran), training seed, task,
+    demonstrations, epochs, full fine-tuning and evaluation (episodes, execution): the pipeline
+    already measured this point, so it is not trained twice.
     """
     r = base_report(paths)
-    if run.exists() or not r or trainable != "all":
+    if run.exists() or not r or trainable != "all" or r.get("train_seed", 0) != seed:
+        return False
+    if not (paths["base"] / f"eval_{init}" / "results.json").exists():
         return False
     settings = r["preset_settings"]
     if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"],

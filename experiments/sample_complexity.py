@@ -1,14 +1,18 @@
-"""Issue 7 (a): success vs number of fine-tuning demonstrations, RPT pre-training vs scratch.
+"""Issue 7 / 18 (a): success vs number of fine-tuning demonstrations, for every arm, over training seeds.
 
-For each demo count N and each init (the ``--base`` pipeline's pre-training run, or scratch
-with the same trunk and the same frozen vision), fine-tune on the first N demonstrations of
-``--task`` and evaluate on ``--eval-episodes`` unseen layouts. Fewer demonstrations get
-proportionally more epochs (:func:`grid.scaled_epochs`), so every point has the same gradient
-steps. A task the base run did not collect (stack) is collected and encoded with the base
-run's encoder first.
+For each demo count N, each arm and each training seed: fine-tune on the first N demonstrations
+of ``--task`` and evaluate on ``--eval-episodes`` unseen layouts, the same layouts for every arm
+and seed. Arms: ``rpt`` (the ``--base`` pipeline's pre-training), ``scratch`` (the same trunk
+untrained), and TorchRL's ``act`` and ``diffusion`` on the same frozen latents and state
+(:mod:`rpt_torchrl.peers`, at their defaults, which ``experiments/peer_search.py`` chose). Fewer
+demonstrations get proportionally more epochs (:func:`grid.scaled_epochs`), so every point has
+the same gradient steps. A task the base run did not collect (stack) is collected and encoded
+with the base run's encoder first. The table pools each point's seeds (two-level bootstrap
+intervals) and gives every arm's difference to RPT with a paired interval (``compare.py``).
 
     python experiments/sample_complexity.py --base runs/small --task pick --demos 10 25 50 100
-    python experiments/sample_complexity.py --base runs/small --task stack --demos 25 50 100
+    python experiments/sample_complexity.py --base runs/small --task pick --demos 25 50 100 \\
+        --arms rpt scratch act diffusion --seeds 0 1 2 --eval-episodes 70
 """
 
 from __future__ import annotations
@@ -18,13 +22,22 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
+import compare  # noqa: E402
 import grid  # noqa: E402
+
+ARMS = ("rpt", "scratch", "act", "diffusion")
+
+
+def run_name(arm: str, demos: int, seed: int) -> str:
+    return f"{arm}_{demos}" if seed == 0 else f"{arm}_{demos}_seed{seed}"
 
 
 def main() -> None:
     parser = grid.experiment_parser(__doc__, name="sample_complexity")
     parser.add_argument("--demos", type=int, nargs="+", default=[10, 25, 50, 100])
-    parser.add_argument("--inits", nargs="+", default=["rpt", "scratch"], choices=["rpt", "scratch"])
+    parser.add_argument("--arms", "--inits", dest="arms", nargs="+", default=["rpt", "scratch"], choices=ARMS,
+                        help="the arms to train (--inits: the earlier name)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds per point")
     args = parser.parse_args()
     paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
@@ -33,30 +46,41 @@ def main() -> None:
     grid.run_jobs([prep], parallel=1, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
     data = [paths["encoded"] / args.task]
     scratch_config = grid.trunk_overrides(paths["pretrain"])
-    jobs, keys = [], []
-    for demos in args.demos:
-        for init in args.inits:
-            run = work / f"{init}_{demos}"
-            epochs = grid.scaled_epochs(args.epochs, demos, max(args.demos))
-            grid.reuse_pipeline_run(run, paths, init=init, task=args.task, demos=demos, epochs=epochs,
-                                    eval_episodes=args.eval_episodes, **grid.policy_settings(args))
-            jobs.append(grid.Job(f"{init}_{demos}", grid.finetune_steps(
-                data=data, init=paths["pretrain"] if init == "rpt" else "scratch", run=run, task=args.task,
-                episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes,
-                **grid.policy_settings(args),
-                config=scratch_config if init == "scratch" else ())))
-            keys.append((init, demos, run))
+    jobs, runs = [], {}
+    # seed-major order: a stopped run has every point at its first seeds before any at the last
+    for seed in args.seeds:
+        for demos in args.demos:
+            for arm in args.arms:
+                run = work / run_name(arm, demos, seed)
+                epochs = grid.scaled_epochs(args.epochs, demos, max(args.demos))
+                grid.reuse_pipeline_run(run, paths, init=arm, task=args.task, demos=demos, epochs=epochs,
+                                        eval_episodes=args.eval_episodes, seed=seed, **grid.policy_settings(args))
+                jobs.append(grid.Job(run.name, grid.finetune_steps(
+                    data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run, task=args.task,
+                    episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes, seed=seed,
+                    method=arm if arm in ("act", "diffusion") else "rpt",
+                    config=scratch_config if arm == "scratch" else (), **grid.policy_settings(args))))
+                runs.setdefault((arm, demos), []).append(run)
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
                   report_only=args.report_only)
     if args.dry_run:
         return
-    points = [(job, grid.point(run, init=init, demos=demos)) for job, (init, demos, run) in zip(jobs, keys)]
-    rows = grid.write_results(results, title=f"Sample complexity on {args.task}: RPT vs scratch", points=points,
-                              columns=["init", "demos"], prep=[prep], argv=sys.argv)
-    series = {init: ([r["demos"] for r in rows if r["init"] == init], [r for r in rows if r["init"] == init])
-              for init in args.inits}
-    grid.plot_rates(results / "success.png", series, xlabel="fine-tuning demonstrations",
-                    title=f"{args.task}: success vs demonstrations")
+    flags = {}
+    for key, point_runs in runs.items():
+        found = compare.outcomes([r / "eval" / "results.json" for r in point_runs])
+        if found is not None:
+            flags[key] = found
+    from rpt_torchrl.pipeline import machine_description
+
+    argv = ["python", *[a for a in sys.argv if a != "--report-only"]]
+    table = compare.write_comparison(
+        results, title=f"Sample complexity on {args.task}: {', '.join(args.arms)}", x_name="demos", flags=flags,
+        arms=args.arms, xs=args.demos, reference=args.arms[0], argv=argv, machine=machine_description(),
+        commands=[step.command for job in [prep, *jobs] for step in job.steps],
+        notes=f"Training seeds {', '.join(map(str, args.seeds))}; fine-tuning epochs scaled to equal gradient steps "
+              f"({args.epochs} at {max(args.demos)} demos); evaluation seeds 1000000.. (unseen layouts).")
+    compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=args.arms,
+                            xlabel="fine-tuning demonstrations", title=f"{args.task}: success vs demonstrations")
     print((results / "table.md").read_text())
 
 

@@ -239,23 +239,24 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 def _cmd_finetune(args: argparse.Namespace) -> int:
     from rpt_torchrl.models import RPTConfig, parse_overrides, parse_trainable
+    from rpt_torchrl.peers import PEER_CONFIGS
     from rpt_torchrl.train.finetune import SCRATCH, finetune
 
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
-    overrides = parse_overrides(args.config)
     if args.method == "rpt" and args.init is None:
         raise ValueError("--init: --method rpt needs a pre-training run directory, or 'scratch' for the baseline.")
     init = args.init or SCRATCH
-    if init != SCRATCH and overrides:
+    peer_class = PEER_CONFIGS.get(args.method)
+    overrides = parse_overrides(args.config, peer_class)  # a peer's --config sets its own config's fields
+    if args.method == "rpt" and init != SCRATCH and overrides:
         raise ValueError("--config sets the architecture of --init scratch only; a pre-trained run brings its own.")
-    if args.method != "rpt" and overrides:
-        raise ValueError(f"--config sets RPT's architecture; --method {args.method} uses its own defaults.")
     summary = finetune(args.data, args.out, method=args.method, init=init, trainable=parse_trainable(args.trainable),
                        episodes=args.episodes, mask_past=tuple(args.mask_past),
                        model_config=RPTConfig(**overrides) if init == SCRATCH and args.method == "rpt" else None,
+                       peer_config=peer_class(**overrides) if peer_class else None,
                        train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
                        progress=not args.quiet)
     val = summary["validation"]
@@ -401,8 +402,9 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     d = TrainConfig()
     parser.add_argument("--out", required=True, help="run directory (checkpoint.pt, summary.json, logs/, curves.png)")
     parser.add_argument("--config", nargs="*", default=[], metavar="NAME=VALUE",
-                        help="RPTConfig fields, e.g. hidden_dim=128 context_length=8 masking=timestep "
-                             "(default: none, RPTConfig's defaults)")
+                        help="architecture fields: RPTConfig's (pretrain; finetune --init scratch), e.g. "
+                             "hidden_dim=128 context_length=8, or the peer's ACTConfig / DiffusionConfig "
+                             "(finetune --method act|diffusion), e.g. kl_weight=1 (default: none, the defaults)")
     parser.add_argument("--epochs", type=int, default=d.epochs, help="passes over the training windows")
     parser.add_argument("--batch-size", type=int, default=d.batch_size, help="windows per step, over all processes")
     parser.add_argument("--lr", type=float, default=d.lr, help="peak AdamW learning rate")

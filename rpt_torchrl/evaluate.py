@@ -76,6 +76,7 @@ def evaluate(
     video: int = 0,
     encoder: str | None = None,
     parallel: bool = True,
+    env_options: dict[str, Any] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Success rate of a fine-tuned actor on ``episodes`` seeded episodes, with a 95% Wilson interval.
@@ -96,6 +97,9 @@ def evaluate(
         video: episodes to record.
         encoder: the encoder file if it moved since encoding (``PATH`` or ``mvp:PATH``).
         parallel: ``ParallelEnv`` workers (``False``: ``SerialEnv``, in this process).
+        env_options: further :func:`~rpt_torchrl.envs.make_env` options (``benchmarks/evaluate.py``
+            runs the old rendering and reset path with them); not recorded as a setting, since
+            the env's numbers are the same either way.
     """
     from rpt_torchrl.data.format import read_meta
     from rpt_torchrl.policy import batched_policy_env, make_policy
@@ -122,7 +126,8 @@ def evaluate(
     cameras, context_length = actor_inputs(payload)
     env = batched_policy_env(task, num_envs=min(workers, episodes), episodes=episodes, seed=seed, parallel=parallel,
                              encoder=vision, context_length=context_length, cameras=cameras,
-                             image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"])
+                             image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"],
+                             env_options=env_options)
     policy = make_policy(actor, chunk_size=actor.chunk_size, replan_interval=replan_interval,
                          temporal_ensemble=temporal_ensemble)
     start = time.perf_counter()

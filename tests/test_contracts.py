@@ -30,13 +30,15 @@ CFG = RPTConfig(latent_dim=6, hidden_dim=16, num_heads=2, num_blocks=1, context_
 
 
 def module_classes() -> dict[str, type]:
-    """Every TensorDictModuleBase subclass defined in rpt_torchrl (transforms are env-side, not modules)."""
+    """Every TensorDictModuleBase subclass defined in rpt_torchrl that runs (transforms are env-side,
+    not modules; a base with no ``forward`` of ours, such as PeerChunkLoss, runs through its subclasses)."""
     found = {}
     for info in pkgutil.walk_packages(rpt_torchrl.__path__, "rpt_torchrl."):
         module = importlib.import_module(info.name)
         for _, cls in inspect.getmembers(module, inspect.isclass):
             if (cls.__module__ == module.__name__ and issubclass(cls, TensorDictModuleBase)
-                    and not issubclass(cls, Transform)):
+                    and not issubclass(cls, Transform)
+                    and inspect.unwrap(cls.forward).__module__.startswith("rpt_torchrl")):
                 found[f"{cls.__module__}.{cls.__qualname__}"] = cls
     return found
 

@@ -100,12 +100,15 @@ def test_a_pipeline_point_is_reused_only_with_the_same_settings(tmp_path):
     base = tmp_path / "base"
     for name in ("finetune_rpt", "eval_rpt"):
         (base / name).mkdir(parents=True)
+    (base / "eval_rpt" / "results.json").write_text("{}")
     settings = {"demos": 10, "finetune_epochs": 4, "eval_episodes": 50, "temporal_ensemble": 0.01,
                 "mask_past": ["action"]}
     (base / "report.json").write_text(json.dumps({"task": "pick", "preset_settings": settings}))
     paths = {"base": base}
     same = dict(init="rpt", task="pick", demos=10, epochs=4, eval_episodes=50, temporal_ensemble=0.01)
     assert not grid.reuse_pipeline_run(tmp_path / "a", paths, **same)  # the base masked past actions
+    assert not grid.reuse_pipeline_run(tmp_path / "c", paths, **same, mask_past=("action",), seed=1)  # other seed
+    assert not grid.reuse_pipeline_run(tmp_path / "d", paths, **{**same, "init": "act"}, mask_past=("action",))
     assert grid.reuse_pipeline_run(tmp_path / "b", paths, **same, mask_past=("action",))
     assert (tmp_path / "b" / "finetune").resolve() == (base / "finetune_rpt").resolve()
 
@@ -185,3 +188,56 @@ def test_tables_and_plots_get_the_usual_mode(tmp_path):
         os.umask(old)
     assert {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()} == dict.fromkeys(
         ["table.md", "table.json", "success.png"], 0o644)
+
+
+import compare  # noqa: E402
+
+
+def _evaluation(path: pathlib.Path, flags, seed=1_000_000):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    records = [{"episode": e, "success": bool(f)} for e, f in enumerate(flags)]
+    path.write_text(json.dumps({"seed": seed, "per_episode": records[::-1]}))  # order on disk does not matter
+    return path
+
+
+def test_outcomes_pair_the_seeds_on_their_common_layouts(tmp_path):
+    a = _evaluation(tmp_path / "a.json", [1, 0, 1, 1])
+    b = _evaluation(tmp_path / "b.json", [0, 0, 1])
+    assert compare.outcomes([a, b]).tolist() == [[True, False, True], [False, False, True]]
+    assert compare.outcomes([a, tmp_path / "missing.json"]) is None
+    other = _evaluation(tmp_path / "c.json", [1, 1, 1], seed=2_000_000)
+    with pytest.raises(ValueError, match="different seeds"):
+        compare.outcomes([a, other])
+
+
+def test_a_comparison_pools_seeds_and_names_established_differences(tmp_path):
+    import numpy as np
+
+    good = np.array([[1] * 60 + [0] * 10] * 3, dtype=bool)  # 86% on every seed
+    poor = np.array([[1] * 20 + [0] * 50] * 3, dtype=bool)  # 29%
+    same = good.copy()
+    one = compare.summarize(good[:1])
+    assert one["interval"] == "Wilson" and one["episodes"] == 70
+    pooled = compare.summarize(good)
+    assert pooled["seeds"] == 3 and pooled["episodes"] == 210 and pooled["ci95"][0] < pooled["rate"] < pooled["ci95"][1]
+    table = compare.write_comparison(
+        tmp_path, title="t", x_name="demos", flags={("rpt", 25): good, ("scratch", 25): poor, ("act", 25): same},
+        arms=["rpt", "scratch", "act", "diffusion"], xs=[25], reference="rpt", argv=["python", "x.py"],
+        machine="test machine")
+    diffs = {d["arms"]: d for d in table["differences"]}
+    assert diffs["rpt - scratch"]["established"] and diffs["rpt - scratch"]["ci95"][0] > 0.4
+    assert not diffs["rpt - act"]["established"] and diffs["rpt - act"]["difference"] == 0
+    text = (tmp_path / "table.md").read_text()
+    assert "| 25 | rpt - scratch | +57.1 |" in text and "**yes**" in text
+    assert "Not measured yet (rerun the command to run them): diffusion at demos 25." in text
+    compare.plot_comparison(tmp_path / "p.png", table["rows"], x_name="demos", arms=["rpt", "scratch"],
+                            xlabel="demos", title="t")
+    assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_finetune_steps_of_a_peer_arm(tmp_path):
+    (fine,) = grid.finetune_steps(data=["d"], init="scratch", run=tmp_path / "r", task="pick", episodes=5, epochs=3,
+                                  eval_episodes=0, method="act", seed=2, config=["kl_weight=1"], lr=1e-3)
+    assert fine.argv[fine.argv.index("--method") + 1] == "act" and "--init" not in fine.argv
+    assert fine.argv[fine.argv.index("--seed") + 1] == "2" and fine.argv[fine.argv.index("--lr") + 1] == "0.001"
+    assert fine.argv[fine.argv.index("--config") + 1] == "kl_weight=1"

@@ -7,6 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from rpt_torchrl.models import RPTConfig
+from rpt_torchrl.peers import ACTConfig
 from rpt_torchrl.train import TrainConfig, load_checkpoint, pretrain
 from rpt_torchrl.train.finetune import finetune, load_actor
 from rpt_torchrl.train.windows import context_windows
@@ -206,8 +207,19 @@ def test_cli_finetune_method_act(synthetic_encoded, tmp_path, capsys):
                  "--batch-size", "8", "--out", str(out), "--quiet"]) == 0
     assert "fine-tuning (act" in capsys.readouterr().out
     assert load_checkpoint(out)["method"] == "act"
-    # RPT still needs --init (a run or 'scratch'), and a peer refuses RPT's architecture options.
+    # RPT still needs --init (a run or 'scratch'); a peer's --config sets its own config's fields.
     assert main(["finetune", "--data", str(synthetic_encoded), "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "--init" in capsys.readouterr().err
-    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "diffusion", "--config", "hidden_dim=32",
+    tuned = tmp_path / "tuned"
+    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "act", "--config", "kl_weight=1",
+                 "hidden_dim=32", "nheads=2", "dim_feedforward=64", "--episodes", "4", "--epochs", "1",
+                 "--batch-size", "8", "--out", str(tuned), "--quiet"]) == 0
+    assert load_checkpoint(tuned)["peer"]["config"] == ACTConfig(hidden_dim=32, nheads=2, kl_weight=1,
+                                                                 dim_feedforward=64).to_dict()
+    capsys.readouterr()
+    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "diffusion", "--config", "kl_weight=1",
                  "--out", str(tmp_path / "y"), "--quiet"]) == 2
+    assert "NAME one of ['beta_end'" in capsys.readouterr().err  # RPT's and ACT's fields are not the diffusion's
+    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "act", "--config", "dim_feedforward=x",
+                 "--out", str(tmp_path / "z"), "--quiet"]) == 2
+    assert "dim_feedforward takes an int or none" in capsys.readouterr().err

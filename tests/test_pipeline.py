@@ -72,18 +72,31 @@ def _experiment(script: str, base: pathlib.Path, tmp: pathlib.Path, *args: str) 
 def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
     ran = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "4")
     table = json.loads((ran["results"] / "pick" / "table.json").read_text())
-    assert [(r["init"], r["demos"]) for r in table["rows"]] == [("rpt", 2), ("scratch", 2), ("rpt", 4), ("scratch", 4)]
+    assert [(r["arm"], r["demos"]) for r in table["rows"]] == [("rpt", 2), ("scratch", 2), ("rpt", 4), ("scratch", 4)]
     for row in table["rows"]:
-        assert row["episodes"] == 2 and row["train_episodes"] == row["demos"]
-        assert row["eval_seeds"][0] >= 1_000_000
+        assert row["episodes"] == 2 and row["seeds"] == 1 and row["ci95"][0] <= row["rate"] <= row["ci95"][1]
+    assert [d["arms"] for d in table["differences"]] == ["rpt - scratch"] * 2
     # 2 demos get twice the epochs of 4: the same gradient steps per point, about
-    steps = {(r["init"], r["demos"]): r["finetune_steps"] for r in table["rows"]}
-    assert abs(steps["rpt", 2] - steps["rpt", 4]) <= 0.5 * steps["rpt", 4]
+    work = ran["work"] / "pick"
+    steps = {n: json.loads((work / n / "finetune" / "summary.json").read_text())["step"] for n in ("rpt_2", "rpt_4")}
+    assert abs(steps["rpt_2"] - steps["rpt_4"]) <= 0.5 * steps["rpt_4"]
+    for name in ("rpt_2", "scratch_4"):
+        result = json.loads((work / name / "eval" / "results.json").read_text())
+        assert result["train_demos"] == int(name[-1]) and result["seeds"][0] >= 1_000_000
     assert (ran["results"] / "pick" / "success.png").exists()
     assert "rpt-torchrl evaluate" in (ran["results"] / "pick" / "table.md").read_text()
     # a rerun finds every point done and trains nothing
     again = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "4")
     assert not [line for line in again["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl" in line]
+    # a peer arm and a second training seed: points pooled over seeds, the first seed's rpt point reused
+    more = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "rpt", "act",
+                       "--seeds", "0", "1")
+    started = [line for line in more["stdout"].splitlines() if line.startswith("[") and "finetune" in line]
+    assert len(started) == 3 and not any("rpt_2/" in line for line in started)
+    table = json.loads((ran["results"] / "pick" / "table.json").read_text())
+    assert [(r["arm"], r["seeds"], r["episodes"]) for r in table["rows"]] == [("rpt", 2, 4), ("act", 2, 4)]
+    assert table["differences"][0]["arms"] == "rpt - act" and len(table["differences"][0]["ci95"]) == 2
+    assert json.loads((work / "act_2_seed1" / "eval" / "results.json").read_text())["method"] == "act"
 
 
 @pytest.mark.slow

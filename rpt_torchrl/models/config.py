@@ -136,15 +136,17 @@ class RPTConfig:
         return cls(**fields)
 
 
-def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
-    """Turns ``--config`` pairs into typed :class:`RPTConfig` changes.
+def parse_overrides(pairs: Sequence[str], config: type = None) -> dict[str, Any]:
+    """Turns ``--config`` pairs into typed changes of a config dataclass (:class:`RPTConfig` by default).
 
     Args:
         pairs: ``NAME=VALUE`` strings; ``cameras`` and the tuple fields take comma-separated
-            values, booleans ``true``/``false``, ``modality_weights`` also ``none``.
+            values, booleans ``true``/``false``, ``modality_weights`` and optional ints also ``none``.
+        config: the dataclass whose fields the pairs set (e.g. a peer's
+            :class:`~rpt_torchrl.peers.ACTConfig`). Defaults to ``None`` (:class:`RPTConfig`).
 
     Returns:
-        ``{field: value}`` to pass to :class:`RPTConfig`.
+        ``{field: value}`` to pass to the config.
 
     Raises:
         ValueError: naming the pair, the field and the type it takes.
@@ -157,20 +159,22 @@ def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
         ...
         ValueError: --config hidden_dim=abc: hidden_dim takes an int, e.g. hidden_dim=192.
     """
-    fields = {f.name: f for f in dataclasses.fields(RPTConfig)}
-    defaults = RPTConfig()
+    config = config or RPTConfig
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    defaults = config()
     out: dict[str, Any] = {}
     for pair in pairs:
         name, sep, text = pair.partition("=")
         name = name.strip().replace("-", "_")
         if not sep or name not in fields:
             raise ValueError(f"--config {pair!r}: expected NAME=VALUE with NAME one of {sorted(fields)}.")
-        out[name] = _parse_field(name, text.strip(), getattr(defaults, name), pair=pair)
+        out[name] = _parse_field(name, text.strip(), getattr(defaults, name), pair=pair,
+                                 annotation=str(fields[name].type))
     return out
 
 
-def _parse_field(name: str, text: str, default: Any, *, pair: str) -> Any:
-    """One ``--config`` value as the type of ``RPTConfig.<name>``; a bad one names the field and its type."""
+def _parse_field(name: str, text: str, default: Any, *, pair: str, annotation: str = "") -> Any:
+    """One ``--config`` value as the type of the field ``name``; a bad one names the field and its type."""
     if name == "cameras":
         return tuple(t for t in text.split(",") if t)
     if isinstance(default, bool):
@@ -183,12 +187,18 @@ def _parse_field(name: str, text: str, default: Any, *, pair: str) -> Any:
         kind, example, parse = "a float", default, float
     elif isinstance(default, int) or name == "latent_dim":
         kind, example, parse = "an int", default if default is not None else 384, int
+    elif default is None and annotation.startswith("int"):
+        kind, example, parse = "an int or none", 512, _parse_optional_int
     else:
         return text
     try:
         return parse(text)
     except ValueError:
         raise ValueError(f"--config {pair}: {name} takes {kind}, e.g. {name}={example}.") from None
+
+
+def _parse_optional_int(text: str) -> int | None:
+    return None if text.lower() == "none" else int(text)
 
 
 def _parse_bool(text: str) -> bool:

@@ -25,7 +25,7 @@ from rpt_torchrl.peers.diffusion import (
     DiffusionChunkNet,
     DiffusionConfig,
 )
-from rpt_torchrl.peers.inputs import PeerChunkActor, PeerInputs, hold_last_valid, unit_statistics
+from rpt_torchrl.peers.inputs import PeerChunkActor, PeerChunkLoss, PeerInputs, hold_last_valid, unit_statistics
 
 PEER_CONFIGS: dict[str, type] = {"act": ACTConfig, "diffusion": DiffusionConfig}
 """The peer methods and their config classes."""
@@ -136,6 +136,7 @@ def peer_from_record(record: Mapping[str, Any]) -> PeerActor:
 
 __all__ = [
     "ACTChunkActor", "ACTChunkLoss", "ACTChunkNet", "ACTConfig", "ChunkScoreNetwork", "DiffusionChunkActor",
-    "DiffusionChunkLoss", "DiffusionChunkNet", "DiffusionConfig", "PEER_CONFIGS", "PeerActor", "PeerChunkActor", "PeerInputs",
+    "DiffusionChunkLoss", "DiffusionChunkNet", "DiffusionConfig", "PEER_CONFIGS", "PeerActor", "PeerChunkActor", "PeerChunkLoss",
+    "PeerInputs",
     "build_peer", "hold_last_valid", "peer_from_record", "peer_record", "unit_statistics",
 ]

@@ -10,7 +10,6 @@ chunk steps excluded.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -19,12 +18,10 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules.models import ACTModel
-from torchrl.objectives import ACTLoss, LossModule
+from torchrl.objectives import ACTLoss
 
-from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
-from rpt_torchrl.keys import read_keys
-from rpt_torchrl.models.actor import CONTEXT_FIX
-from rpt_torchrl.peers.inputs import PeerChunkActor, PeerInputs, check_positive, hold_last_valid
+from rpt_torchrl.keys import ACTION_DIM, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
+from rpt_torchrl.peers.inputs import PeerChunkActor, PeerChunkLoss, PeerInputs, check_positive
 
 
 
@@ -197,7 +194,7 @@ class _PadMaskedACT(nn.Module):
 _OBSERVATION = "peer_observation"  # internal: the sub-TensorDict ACTLoss hands to the network
 
 
-class ACTChunkLoss(LossModule):
+class ACTChunkLoss(PeerChunkLoss):
     """TorchRL's :class:`~torchrl.objectives.ACTLoss` on RPT's fine-tuning batches.
 
     Consumes the batches of :func:`~rpt_torchrl.train.windows.context_windows` as they are:
@@ -238,38 +235,11 @@ class ACTChunkLoss(LossModule):
         ['kl', 'loss_act', 'reconstruction']
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """The entries read from a batch.
-
-        Attributes:
-            latent: the latent window. Defaults to ``("context", "latent")``.
-            state: the state window. Defaults to ``("context", "state")``.
-            chunk: the absolute target chunk. Defaults to ``("vla_action", "chunk")``.
-            pad: the padding mask (``None``, or absent from a batch: nothing is padded).
-                Defaults to ``"action_is_pad"``.
-        """
-
-        latent: NestedKey = CONTEXT_LATENT_KEY
-        state: NestedKey = CONTEXT_STATE_KEY
-        chunk: NestedKey = CHUNK_KEY
-        pad: NestedKey | None = ACTION_IS_PAD_KEY
-
-    default_keys = _AcceptedKeys
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
-
     def __init__(self, actor: ACTChunkActor, *, kl_weight: float | None = None) -> None:
-        super().__init__()
+        super().__init__(actor)
         kl_weight = actor.config.kl_weight if kl_weight is None else float(kl_weight)
         if not kl_weight >= 0:
             raise ValueError(f"kl_weight must be >= 0; got {kl_weight}.")
-        self.inputs = actor.net.inputs  # shared: the statistics are the actor's
-        # The actor's modules are not the loss's submodules (TorchRL keeps a loss's networks outside its
-        # registry): kept here so that train()/eval() on the loss reach their dropout too.
-        self.__dict__["_actor"] = actor
-        self.chunk_size = actor.chunk_size
         network = TensorDictModule(_PadMaskedACT(actor.net.model),
                                    in_keys=[("observation", "vector"), ("observation", "is_pad"), "action_chunk"],
                                    out_keys=["action_pred", "mu", "log_var"])
@@ -280,29 +250,12 @@ class ACTChunkLoss(LossModule):
     def kl_weight(self) -> float:
         return self.act_loss.kl_weight
 
-    def train(self, mode: bool = True) -> ACTChunkLoss:
-        super().train(mode)
-        self._actor.train(mode)
-        return self
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys
-        return [k for k in (keys.latent, keys.state, keys.chunk, keys.pad) if k is not None]
-
     @property
     def out_keys(self) -> list[str]:
         return ["loss_act", "reconstruction", "kl"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        keys, reader = self.tensor_keys, type(self).__name__
-        latent, state, chunk = read_keys(tensordict, [keys.latent, keys.state, keys.chunk], owner=reader, fix=CONTEXT_FIX)
-        observation = self.inputs(latent, state)
-        target = self.inputs.normalize_actions(chunk)
-        is_pad = tensordict.get(keys.pad, None) if keys.pad is not None else None
-        if is_pad is None:
-            is_pad = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
-        target = hold_last_valid(target, is_pad)
+        observation, target, is_pad = self.standardized_batch(tensordict)
         batch = observation.shape[:-1]
         inner = TensorDict({_OBSERVATION: TensorDict({"vector": observation, "is_pad": is_pad}, batch),
                             CHUNK_KEY: target}, batch)

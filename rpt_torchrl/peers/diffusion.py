@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -21,12 +20,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import DiffusionActor
-from torchrl.objectives import DiffusionBCLoss, LossModule
+from torchrl.objectives import DiffusionBCLoss
 
-from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
-from rpt_torchrl.keys import read_keys
-from rpt_torchrl.models.actor import CONTEXT_FIX
-from rpt_torchrl.peers.inputs import PeerChunkActor, PeerInputs, check_positive, hold_last_valid
+from rpt_torchrl.keys import ACTION_DIM, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
+from rpt_torchrl.peers.inputs import PeerChunkActor, PeerChunkLoss, PeerInputs, check_positive
 
 
 MAX_TERMINAL_ALPHA_BAR = 0.01
@@ -281,7 +278,7 @@ class DiffusionChunkActor(PeerChunkActor):
         return self.net.config
 
 
-class DiffusionChunkLoss(LossModule):
+class DiffusionChunkLoss(PeerChunkLoss):
     """TorchRL's :class:`~torchrl.objectives.DiffusionBCLoss` on RPT's fine-tuning batches.
 
     Consumes the batches of :func:`~rpt_torchrl.train.windows.context_windows` as they are:
@@ -315,60 +312,16 @@ class DiffusionChunkLoss(LossModule):
         >>> loss(batch)["loss_diffusion_bc"].backward()
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """The entries read from a batch.
-
-        Attributes:
-            latent: the latent window. Defaults to ``("context", "latent")``.
-            state: the state window. Defaults to ``("context", "state")``.
-            chunk: the absolute target chunk. Defaults to ``("vla_action", "chunk")``.
-            pad: the padding mask (``None``, or absent from a batch: nothing is padded).
-                Defaults to ``"action_is_pad"``.
-        """
-
-        latent: NestedKey = CONTEXT_LATENT_KEY
-        state: NestedKey = CONTEXT_STATE_KEY
-        chunk: NestedKey = CHUNK_KEY
-        pad: NestedKey | None = ACTION_IS_PAD_KEY
-
-    default_keys = _AcceptedKeys
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
-
     def __init__(self, actor: DiffusionChunkActor) -> None:
-        super().__init__()
-        self.inputs = actor.net.inputs  # shared: the statistics are the actor's
-        # The actor's modules are not the loss's submodules (TorchRL keeps a loss's networks outside its
-        # registry): kept here so that train()/eval() on the loss reach their dropout too.
-        self.__dict__["_actor"] = actor
-        self.chunk_size = actor.chunk_size
+        super().__init__(actor)
         self.bc_loss = DiffusionBCLoss(actor.net.diffusion, reduction="none")
-
-    def train(self, mode: bool = True) -> DiffusionChunkLoss:
-        super().train(mode)
-        self._actor.train(mode)
-        return self
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys
-        return [k for k in (keys.latent, keys.state, keys.chunk, keys.pad) if k is not None]
 
     @property
     def out_keys(self) -> list[str]:
         return ["loss_diffusion_bc"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        keys, reader = self.tensor_keys, type(self).__name__
-        latent, state, chunk = read_keys(tensordict, [keys.latent, keys.state, keys.chunk], owner=reader, fix=CONTEXT_FIX)
-        observation = self.inputs(latent, state)
-        target = self.inputs.normalize_actions(chunk)
-        is_pad = tensordict.get(keys.pad, None) if keys.pad is not None else None
-        if is_pad is None:
-            is_pad = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
-        target = hold_last_valid(target, is_pad)
+        observation, target, is_pad = self.standardized_batch(tensordict)
         batch = observation.shape[:-1]
         inner = TensorDict({"observation": observation, "action": target.flatten(-2)}, batch)
         per_entry = self.bc_loss(inner)["loss_diffusion_bc"]  # [*B, H·A]

@@ -9,14 +9,17 @@ to absolute joint targets. Its statistics are buffers, so they travel in the sta
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.objectives import LossModule
 
-from rpt_torchrl.keys import ACTION_DIM, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM, read_keys
+from rpt_torchrl.keys import ACTION_DIM, ACTION_IS_PAD_KEY, CHUNK_KEY, CONTEXT_LATENT_KEY, CONTEXT_STATE_KEY, STATE_DIM
+from rpt_torchrl.keys import read_keys
 from rpt_torchrl.models.actor import CONTEXT_FIX
 from rpt_torchrl.models.normalization import Standardizer
 
@@ -184,3 +187,76 @@ class PeerChunkActor(TensorDictModuleBase):
         latent, state = read_keys(tensordict, self.in_keys, owner=type(self).__name__, fix=CONTEXT_FIX)
         tensordict.set(self.out_keys[0], self.net(latent, state))
         return tensordict
+
+
+class PeerChunkLoss(LossModule):
+    """What the peers' losses share: the batch keys, the actor's statistics and the padding rule.
+
+    Reads RPT's fine-tuning batches (:func:`~rpt_torchrl.train.windows.context_windows`): the
+    context windows, the absolute target chunk ``[*B, H, A]`` and ``action_is_pad`` ``[*B, H]``.
+    :meth:`standardized_batch` gives the flat observation, the standardized target with every
+    padded step holding the last valid action (what ``ActionChunkTransform`` writes there anyway,
+    enforced so that what a padded step holds cannot change a loss whose network sees the whole
+    chunk) and the mask. Subclasses (:class:`~rpt_torchrl.peers.ACTChunkLoss`,
+    :class:`~rpt_torchrl.peers.DiffusionChunkLoss`) run TorchRL's loss on it and never write
+    into the input.
+
+    Args:
+        actor: the peer actor to train (its ``net.inputs`` holds the statistics, shared).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """The entries read from a batch.
+
+        Attributes:
+            latent: the latent window. Defaults to ``("context", "latent")``.
+            state: the state window. Defaults to ``("context", "state")``.
+            chunk: the absolute target chunk. Defaults to ``("vla_action", "chunk")``.
+            pad: the padding mask (``None``, or absent from a batch: nothing is padded).
+                Defaults to ``"action_is_pad"``.
+        """
+
+        latent: NestedKey = CONTEXT_LATENT_KEY
+        state: NestedKey = CONTEXT_STATE_KEY
+        chunk: NestedKey = CHUNK_KEY
+        pad: NestedKey | None = ACTION_IS_PAD_KEY
+
+    default_keys = _AcceptedKeys
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator
+
+    def __init__(self, actor: PeerChunkActor) -> None:
+        super().__init__()
+        self.inputs = actor.net.inputs  # shared: the statistics are the actor's
+        # The actor's modules are not the loss's submodules (TorchRL keeps a loss's networks outside its
+        # registry): kept here so that train()/eval() on the loss reach their dropout too.
+        self.__dict__["_actor"] = actor
+        self.chunk_size = actor.chunk_size
+
+    def train(self, mode: bool = True) -> PeerChunkLoss:
+        super().train(mode)
+        self._actor.train(mode)
+        return self
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [k for k in (keys.latent, keys.state, keys.chunk, keys.pad) if k is not None]
+
+    def standardized_batch(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(observation [*B, obs_dim], target [*B, H, A] standardized, is_pad [*B, H])`` of a batch.
+
+        Raises:
+            KeyError: a key the loss reads is missing (named, with the fix).
+        """
+        keys = self.tensor_keys
+        latent, state, chunk = read_keys(tensordict, [keys.latent, keys.state, keys.chunk],
+                                         owner=type(self).__name__, fix=CONTEXT_FIX)
+        observation = self.inputs(latent, state)
+        target = self.inputs.normalize_actions(chunk)
+        is_pad = tensordict.get(keys.pad, None) if keys.pad is not None else None
+        if is_pad is None:
+            is_pad = torch.zeros(target.shape[:-1], dtype=torch.bool, device=target.device)
+        return observation, hold_last_valid(target, is_pad), is_pad

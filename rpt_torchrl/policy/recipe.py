@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
@@ -29,6 +30,7 @@ def policy_env(
     seed: int = 0,
     end_after_success: int | None = 1,
     max_steps: int | None = None,
+    env_options: Mapping[str, Any] | None = None,
 ) -> EnvBase:
     """One env as an RPT policy sees it: ``make_env`` + ``LatentVisionTransform`` + ``SensorimotorContext``.
 
@@ -46,6 +48,9 @@ def policy_env(
             (:class:`~rpt_torchrl.data.EpisodeSeeder`); ``None`` seeds the env once with ``seed``.
         end_after_success: end episodes this many steps after success (``None``: never).
         max_steps: episode length (default: the task's).
+        env_options: further :func:`~rpt_torchrl.envs.make_env` keyword options (such as
+            ``cache_cameras=False``, the old rendering path a benchmark compares against).
+            Defaults to ``None``.
 
     Examples:
         >>> env = policy_env("pick", encoder=None, context_length=4)
@@ -56,7 +61,7 @@ def policy_env(
 
     env = make_env(task, cameras=cameras if encoder is not None else (), image_size=image_size,
                    from_pixels=encoder is not None, seed=seed if episode_ids is None else None,
-                   end_after_success=end_after_success, max_steps=max_steps)
+                   end_after_success=end_after_success, max_steps=max_steps, **(env_options or {}))
     if episode_ids is not None:
         env.append_transform(EpisodeSeeder(episode_ids, seed=seed))
     if encoder is not None:

@@ -1,0 +1,163 @@
+"""Comparing arms: success pooled over training seeds on shared layouts, and differences with intervals.
+
+Every arm's training seed ``s`` is evaluated on the same layouts (evaluation seeds
+1 000 000 + e), so an arm at one point is an ``[S, E]`` array of success flags. Its rate comes
+with a two-level bootstrap interval over seeds and layouts
+(:func:`~rpt_torchrl.stats.hierarchical_bootstrap`; Wilson's with one seed), and the
+difference of two arms with a paired bootstrap interval that draws the layouts once for both
+(:func:`~rpt_torchrl.stats.paired_difference`). A difference is *established* when its 95%
+interval excludes 0.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import shlex
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
+from rpt_torchrl.stats import hierarchical_bootstrap, newcombe_difference, paired_difference, wilson_interval
+
+
+def outcomes(evaluations: Sequence[pathlib.Path]) -> np.ndarray | None:
+    """``[S, E]`` success flags from the ``results.json`` of each seed's evaluation, on their common layouts.
+
+    ``E`` is the largest number of layouts every evaluation ran (episode ``e`` is layout
+    ``seed + e`` in each). ``None`` while any evaluation is missing.
+
+    Raises:
+        ValueError: the evaluations started from different evaluation seeds (not paired).
+    """
+    flags, bases = [], set()
+    for path in evaluations:
+        if not path.exists():
+            return None
+        result = json.loads(path.read_text())
+        bases.add(result["seed"])
+        flags.append([bool(r["success"]) for r in sorted(result["per_episode"], key=lambda r: r["episode"])])
+    if len(bases) > 1:
+        raise ValueError(f"evaluations {[str(p) for p in evaluations]} start from different seeds {sorted(bases)}: "
+                         "evaluate every arm on the same --seed.")
+    episodes = min(len(f) for f in flags)
+    return np.array([f[:episodes] for f in flags], dtype=bool)
+
+
+def summarize(flags: np.ndarray) -> dict[str, Any]:
+    """An arm's pooled rate, its 95% interval (hierarchical bootstrap; Wilson with one seed), per-seed rates."""
+    seeds, episodes = flags.shape
+    successes = int(flags.sum())
+    if seeds > 1:
+        rate, low, high = hierarchical_bootstrap(flags)
+        method = "bootstrap over seeds and layouts"
+    else:
+        rate = successes / episodes
+        low, high = wilson_interval(successes, episodes)
+        method = "Wilson"
+    return {"successes": successes, "episodes": seeds * episodes, "seeds": seeds, "rate": float(rate),
+            "ci95": [float(low), float(high)], "interval": method,
+            "per_seed": [float(r) for r in flags.mean(axis=1)]}
+
+
+def difference(flags_a: np.ndarray, flags_b: np.ndarray) -> dict[str, Any]:
+    """``rate_a - rate_b`` with its paired bootstrap 95% interval (and Newcombe's, ignoring the pairing)."""
+    diff, low, high = paired_difference(flags_a, flags_b)
+    _, n_low, n_high = newcombe_difference(int(flags_a.sum()), flags_a.size, int(flags_b.sum()), flags_b.size)
+    return {"difference": float(diff), "ci95": [float(low), float(high)], "newcombe_ci95": [n_low, n_high],
+            "established": bool(low > 0 or high < 0)}
+
+
+def _percent(x: float) -> str:
+    return f"{100 * x:+.1f}" if x else "0.0"
+
+
+def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: dict[tuple[str, Any], np.ndarray],
+                     arms: Sequence[str], xs: Sequence[Any], reference: str, argv: Sequence[str],
+                     machine: str, commands: Sequence[str] = (), notes: str = "") -> dict[str, Any]:
+    """``table.md`` and ``table.json``: each arm's pooled rate per ``x``, and every arm's difference to ``reference``.
+
+    ``flags[(arm, x)]`` is that point's ``[S, E]`` array; a point missing from it is listed as
+    not measured. Returns what ``table.json`` holds.
+    """
+    rows, diffs = [], []
+    for x in xs:
+        for arm in arms:
+            if (arm, x) in flags:
+                rows.append({"arm": arm, x_name: x, **summarize(flags[arm, x])})
+        if (reference, x) in flags:
+            for arm in arms:
+                if arm != reference and (arm, x) in flags:
+                    diffs.append({x_name: x, "arms": f"{reference} - {arm}",
+                                  **difference(flags[reference, x], flags[arm, x])})
+    missing = [f"{arm} at {x_name} {x}" for x in xs for arm in arms if (arm, x) not in flags]
+    lines = [f"# {title}", "", f"`{shlex.join(argv)}`", "", f"Machine: {machine}.", "",
+             "Each point pools its training seeds, every seed evaluated on the same layouts; intervals are 95%: "
+             "a two-level bootstrap over seeds and layouts (Wilson's for a single seed).", "",
+             f"| {x_name} | arm | success | rate | 95% CI | per seed |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        low, high = r["ci95"]
+        per_seed = ", ".join(f"{100 * p:.0f}%" for p in r["per_seed"])
+        lines.append(f"| {r[x_name]} | {r['arm']} | {r['successes']}/{r['episodes']} ({r['seeds']} seeds) | "
+                     f"{r['rate']:.1%} | {low:.1%}–{high:.1%} | {per_seed} |")
+    if diffs:
+        lines += ["", f"Differences to `{reference}` in points (paired bootstrap on the shared layouts; Newcombe's "
+                  "interval, which ignores the pairing, beside it). *Established*: the interval excludes 0.", "",
+                  f"| {x_name} | difference | points | 95% CI | Newcombe 95% CI | established |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for d in diffs:
+            low, high = d["ci95"]
+            n_low, n_high = d["newcombe_ci95"]
+            lines.append(f"| {d[x_name]} | {d['arms']} | {_percent(d['difference'])} | {_percent(low)} to "
+                         f"{_percent(high)} | {_percent(n_low)} to {_percent(n_high)} | "
+                         f"{'**yes**' if d['established'] else 'no'} |")
+    if notes:
+        lines += ["", notes]
+    if missing:
+        lines += ["", f"Not measured yet (rerun the command to run them): {', '.join(missing)}."]
+    if commands:
+        lines += ["", "<details><summary>every command</summary>", "", "```bash", *commands, "```", "</details>"]
+    lines.append("")
+    results.mkdir(parents=True, exist_ok=True)
+    table = {"title": title, "command": shlex.join(argv), "machine": machine, "rows": rows, "differences": diffs,
+             "not_measured": missing}
+    write_text_atomic(results / "table.md", "\n".join(lines))
+    write_json_atomic(results / "table.json", table)
+    return table
+
+
+def plot_comparison(path: pathlib.Path, rows: Sequence[dict[str, Any]], *, x_name: str, arms: Sequence[str],
+                    xlabel: str, title: str) -> None:
+    """Rate vs ``x`` per arm with the rows' 95% intervals as error bars (nothing to plot: no file)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    present = [a for a in arms if any(r["arm"] == a for r in rows)]
+    if not present:
+        return
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for k, arm in enumerate(present):
+        mine = [r for r in rows if r["arm"] == arm]
+        xs = [r[x_name] * (1 + 0.03 * (k - (len(present) - 1) / 2)) for r in mine]  # side by side on a log axis
+        rates = [r["rate"] for r in mine]
+        low = [max(0.0, r["rate"] - r["ci95"][0]) for r in mine]
+        high = [max(0.0, r["ci95"][1] - r["rate"]) for r in mine]
+        ax.errorbar(xs, rates, yerr=[low, high], marker="o", capsize=3, label=arm)
+    ax.set_xscale("log")
+    ticks = sorted({r[x_name] for r in rows})
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    try:
+        save_figure_atomic(fig, path, dpi=120)
+    finally:
+        plt.close(fig)
