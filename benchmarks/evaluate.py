@@ -1,6 +1,6 @@
 """Evaluation env path, before and after the speed-up, and where an evaluation step's time goes.
 
-    python benchmarks/evaluate.py [--task pick] [--episodes 3] [--threads N]
+    python benchmarks/evaluate.py [--task pick] [--episodes 3] [--threads N] [--policy RUN [--eval-episodes 10]]
 
 *Before* is the env as it was: every frame rendered through ``physics.render`` (a new
 ``engine.Camera`` and ``MjvScene`` per frame), the MJCF recompiled into a new physics and GL
@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
+import pathlib
+import sys
+import tempfile
 import time
 import types
 
@@ -33,6 +35,9 @@ from tensordict import TensorDict
 from rpt_torchrl.envs import make_env
 from rpt_torchrl.expert import ScriptedExpert
 from rpt_torchrl.keys import CAMERAS, image_key
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from common import cpu_model, timed  # noqa: E402
 
 CAMERAS_3 = tuple(CAMERAS)
 IMAGE_SIZE = 64
@@ -88,23 +93,34 @@ def compare(task: str, cameras: tuple[str, ...], episodes: int) -> dict[bool, di
             for before, t in totals.items()}
 
 
-def timed(fn, repeats: int) -> float:
-    """Mean ms of ``fn()`` after 3 warm-up calls."""
-    for _ in range(3):
-        fn()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - start) / repeats * 1e3
+OLD_ENV_PATH = {"cache_cameras": False, "recompile_every_episode": True}
+"""``make_env`` options of the env as it was before the speed-up (a new camera per frame, a recompile per reset)."""
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
-                "unknown CPU")
+def end_to_end(policy: str, task: str, episodes: int, *, rounds: int, workers: int,
+               temporal_ensemble: float | None) -> dict[str, dict]:
+    """``rpt-torchrl evaluate`` itself on the old and the new env path, the same seeds, taking turns.
+
+    Each of ``rounds`` rounds evaluates ``episodes`` layouts on both paths (old first, then new),
+    so load from other processes falls on both alike. The old path here keeps the new control
+    ramp (one per control step), so its time is, if anything, too short: the speed-up is a
+    lower bound. Returns per path: episodes, seconds, env steps and every episode's success.
+    """
+    from rpt_torchrl.evaluate import EVAL_SEED, evaluate
+
+    totals = {name: {"episodes": 0, "seconds": 0.0, "steps": 0, "success": []} for name in ("old", "new")}
+    with tempfile.TemporaryDirectory() as scratch:
+        for r in range(rounds):
+            for name, options in (("old", OLD_ENV_PATH), ("new", None)):
+                result = evaluate(policy, task=task, episodes=episodes, seed=EVAL_SEED, workers=workers,
+                                  temporal_ensemble=temporal_ensemble, out=pathlib.Path(scratch) / f"{name}{r}",
+                                  env_options=options, progress=False)
+                total = totals[name]
+                total["episodes"] += result["episodes"]
+                total["seconds"] += result["elapsed_s"]
+                total["steps"] += result["steps"]
+                total["success"] += [rec["success"] for rec in result["per_episode"]]
+    return totals
 
 
 def main() -> None:
@@ -113,6 +129,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3, help="whole episodes per path and camera set")
     parser.add_argument("--repeats", type=int, default=20, help="calls per encoder/actor timing")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--policy", default=None,
+                        help="a fine-tuned run: also time `rpt-torchrl evaluate` on it, old vs new env path")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="layouts per path and round (--policy)")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of both paths (--policy)")
+    parser.add_argument("--workers", type=int, default=2, help="evaluation env workers (--policy)")
+    parser.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="DECAY",
+                        help="evaluate as the small preset does (0: open-loop chunks) (--policy)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -122,6 +145,21 @@ def main() -> None:
     if os.getloadavg()[0] > 0.5 and torch.get_num_threads() > 1:
         print("# other processes are busy: torch's threads then wait on each other (the ViT can be 10x slower); "
               "--threads 1 measures steadily")
+
+    if args.policy:
+        totals = end_to_end(args.policy, args.task, args.eval_episodes, rounds=args.rounds, workers=args.workers,
+                            temporal_ensemble=args.temporal_ensemble or None)
+        print(f"\n`rpt-torchrl evaluate` end to end: {args.policy}, {args.workers} workers, "
+              f"{args.rounds} rounds x {args.eval_episodes} layouts per path, the paths taking turns")
+        print("| env path | episodes | seconds | episodes/s | env steps/s | successes |")
+        print("|---|---|---|---|---|---|")
+        for name, t in totals.items():
+            print(f"| {name} | {t['episodes']} | {t['seconds']:.1f} | {t['episodes'] / t['seconds']:.3f} | "
+                  f"{t['steps'] / t['seconds']:.1f} | {sum(t['success'])} |")
+        old, new = totals["old"], totals["new"]
+        same = old["success"] == new["success"]
+        print(f"| speed-up | | | x{(new['episodes'] / new['seconds']) / (old['episodes'] / old['seconds']):.2f} | | "
+              f"{'the same episodes succeed' if same else 'SUCCESSES DIFFER'} |")
 
     print("\n| env path | cameras | step ms | reset ms | steps/s (resets in) |")
     print("|---|---|---|---|---|")

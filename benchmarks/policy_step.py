@@ -13,7 +13,8 @@ depend on them.
 from __future__ import annotations
 
 import argparse
-import time
+import pathlib
+import sys
 
 import torch
 from tensordict import TensorDict
@@ -22,16 +23,10 @@ from rpt_torchrl.keys import CAMERAS, LATENT_KEY, image_key
 from rpt_torchrl.models import ActionChunkActor, RPTConfig
 from rpt_torchrl.vision import LatentVisionTransform, ViTEncoder
 
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from common import timed  # noqa: E402
+
 CASES = [("vit_tiny", 64, 8), ("vit_small", 224, 16)]
-
-
-def timed(fn, repeats: int) -> float:
-    for _ in range(3):
-        fn()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - start) / repeats * 1e3
 
 
 def main() -> None:

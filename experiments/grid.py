@@ -167,8 +167,10 @@ def scaled_epochs(epochs: int, demos: int, reference: int) -> int:
 
 
 def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_run: bool = False,
-             report_only: bool = False) -> None:
+             report_only: bool = False, on_done: Callable[[Job], None] | None = None) -> None:
     """Runs the jobs, ``parallel`` at a time, each step's output to ``log_dir/<job>.log``.
+
+    ``on_done(job)`` is called as soon as a job's last step has finished (e.g. :func:`save_point`).
 
     Raises:
         RuntimeError: naming every job whose command failed (the others still run to the end).
@@ -192,12 +194,42 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
             if code != 0:
                 return f"{job.name}: `{step.command}` exited {code} (see {log_dir / job.name}.log)"
         print(f"[{time.strftime('%H:%M:%S')}] {job.name}: done", flush=True)
+        if on_done is not None and not dry_run:
+            on_done(job)
         return None
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
         failures = [f for f in pool.map(run, jobs) if f]
     if failures:
         raise RuntimeError("some experiment jobs failed:\n" + "\n".join(failures))
+
+
+POINT_FILES = {"summary.json": "finetune", "results.json": "eval"}
+"""What a finished point keeps in the repository (``results/<experiment>/…/points/<run>/``): the
+fine-tuning summary and the evaluation's results, per-episode records included."""
+
+
+def save_point(run: pathlib.Path, store: pathlib.Path) -> None:
+    """Copies ``run``'s finished summary and results into ``store/<run name>/`` (atomically), so that
+    the point survives the loss of the work directory (machines are not kept between sessions)."""
+    for name, folder in POINT_FILES.items():
+        source = run / folder / name
+        if source.exists():
+            write_text_atomic(store / run.name / name, source.read_text())
+
+
+def restore_point(run: pathlib.Path, store: pathlib.Path) -> bool:
+    """Puts a point saved by :func:`save_point` back into ``run`` where ``run`` lacks it; its steps
+    are then finished and nothing is trained again. Returns whether anything was restored."""
+    saved = store / run.name
+    restored = False
+    for name, folder in POINT_FILES.items():
+        source, target = saved / name, run / folder / name
+        if source.exists() and not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(target, source.read_text())
+            restored = True
+    return restored
 
 
 def point(run: pathlib.Path, *, eval_dir: str = "eval", finetune_dir: str = "finetune",

@@ -63,16 +63,20 @@ def main() -> None:
     paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
     data = [paths["encoded"] / args.task]
+    points = results / "points"  # finished settings, committed: a later session does not train them again
     jobs, keys = [], []
     for method in args.methods:
         for name, config, lr in SEARCH[method]:
             run = work / method / slug(name)
+            grid.restore_point(run, points / method)
             jobs.append(grid.Job(f"{method}_{slug(name)}", grid.finetune_steps(
                 data=data, init="scratch", run=run, task=args.task, episodes=args.demos, epochs=args.epochs,
                 eval_episodes=0, config=config, method=method, lr=lr, **grid.policy_settings(args))))
             keys.append((method, name, config, lr, run))
+    runs = {job.name: run for job, (*_, run) in zip(jobs, keys)}
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
-                  report_only=args.report_only)
+                  report_only=args.report_only,
+                  on_done=lambda job: grid.save_point(runs[job.name], points / runs[job.name].parent.name))
     if args.dry_run:
         return
 

@@ -46,12 +46,14 @@ def main() -> None:
     grid.run_jobs([prep], parallel=1, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
     data = [paths["encoded"] / args.task]
     scratch_config = grid.trunk_overrides(paths["pretrain"])
+    points = results / "points"  # finished points, committed: a later session does not train them again
     jobs, runs = [], {}
     # seed-major order: a stopped run has every point at its first seeds before any at the last
     for seed in args.seeds:
         for demos in args.demos:
             for arm in args.arms:
                 run = work / run_name(arm, demos, seed)
+                grid.restore_point(run, points)
                 epochs = grid.scaled_epochs(args.epochs, demos, max(args.demos))
                 grid.reuse_pipeline_run(run, paths, init=arm, task=args.task, demos=demos, epochs=epochs,
                                         eval_episodes=args.eval_episodes, seed=seed, **grid.policy_settings(args))
@@ -62,7 +64,7 @@ def main() -> None:
                     config=scratch_config if arm == "scratch" else (), **grid.policy_settings(args))))
                 runs.setdefault((arm, demos), []).append(run)
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
-                  report_only=args.report_only)
+                  report_only=args.report_only, on_done=lambda job: grid.save_point(work / job.name, points))
     if args.dry_run:
         return
     flags = {}

@@ -158,7 +158,7 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
     from rpt_torchrl.pipeline import run_pipeline
 
     report = run_pipeline(args.out, preset=args.preset, task=args.task, encoder=args.encoder, seed=args.seed,
-                          arms=args.arms, progress=not args.quiet, echo=print)
+                          arms=args.arms, parallel_arms=args.parallel_arms, progress=not args.quiet, echo=print)
     for name, r in report["success_rate"].items():
         low, high = r["ci95"]
         print(f"{name}: {args.task} success {r['successes']}/{r['episodes']} = "
@@ -333,13 +333,16 @@ def _pipeline_options(parser: argparse.ArgumentParser) -> None:
     d = _keyword_defaults(run_pipeline)
     parser.add_argument("--out", default="runs/pipeline", help="run directory (rerun the same command to resume)")
     parser.add_argument("--preset", default=d["preset"], choices=list(PRESETS),
-                        help="tiny: wiring check in minutes; small: learns on 2 CPU cores in under 45 minutes; "
-                             "full: GPU")
+                        help="tiny: wiring check in minutes; quick: the smallest run that learns pick; small: "
+                             "twice the data, the experiments' base; full: GPU")
     parser.add_argument("--task", default=d["task"], choices=_task_names(), help="fine-tuning and evaluation task")
     parser.add_argument("--encoder", default=d["encoder"],
                         help="mvp:PATH to use an MVP checkpoint (default: train an in-domain MAE encoder)")
     parser.add_argument("--seed", type=int, default=d["seed"],
                         help="training seed (collection and evaluation seeds are fixed per task)")
+    parser.add_argument("--parallel-arms", type=int, default=d["parallel_arms"], metavar="N",
+                        help="arms fine-tuned and evaluated side by side, one process each (default: the preset's; "
+                             "1: one after the other)")
     parser.add_argument("--arms", nargs="+", default=list(d["arms"]), choices=list(ARMS),
                         help="policies fine-tuned and evaluated on the same demonstrations and layouts: rpt, "
                              "scratch (same network, no pre-training), act and diffusion (TorchRL's)")

@@ -30,8 +30,9 @@ class Preset:
     """The sizes of one pipeline run.
 
     Attributes:
-        name: ``tiny`` (a wiring check in minutes, too small to learn), ``small`` (this CPU in
-            under 45 minutes on 2 cores, learns), ``full`` (the GPU / long-run configuration).
+        name: ``tiny`` (a wiring check in minutes, too small to learn), ``quick`` (the default:
+            the smallest run that learns pick, 50 demos), ``small`` (100 demos, twice the data;
+            the experiments' base), ``full`` (the GPU / long-run configuration).
         episodes: episodes collected per pre-training task (the target task's dataset also
             provides the demonstrations).
         demos: fine-tuning demonstrations of the target task (the first ``demos`` episodes).
@@ -45,6 +46,9 @@ class Preset:
             decay ``m``) instead of executing each action chunk open loop; ``None``: open loop.
         mask_past: modalities both fine-tuned actors (RPT and scratch) see only at the current
             step (:class:`~rpt_torchrl.models.ActionChunkActor`); ``()``: the whole history.
+        parallel_arms: arms fine-tuned and evaluated side by side, each in its own process with
+            ``cores / parallel_arms`` torch threads and its envs in that process: on 2 CPU cores
+            two one-thread jobs get more done than one two-thread job. ``1``: one after the other.
     """
 
     name: str
@@ -60,6 +64,7 @@ class Preset:
     workers: int = 2
     temporal_ensemble: float | None = None
     mask_past: tuple[str, ...] = ()
+    parallel_arms: int = 1
 
 
 PRESETS = {
@@ -67,16 +72,22 @@ PRESETS = {
                    mae=dict(image_size=32, patch_size=8, depth=2, steps=60, batch_size=32, decoder_depth=1,
                             pool="keypoints"),
                    model=dict(hidden_dim=64, num_heads=4, num_blocks=2, context_length=4, chunk_size=8),
-                   pretrain_epochs=3, finetune_epochs=6, batch_size=32, eval_episodes=6),
+                   pretrain_epochs=3, finetune_epochs=6, batch_size=32, eval_episodes=6, parallel_arms=2),
+    "quick": Preset("quick", episodes=60, demos=50, image_size=64,
+                    mae=dict(image_size=64, patch_size=8, depth=6, steps=300, batch_size=64, pool="keypoints"),
+                    model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=20, batch_size=64,
+                    eval_episodes=50, temporal_ensemble=0.01, parallel_arms=2),
     "small": Preset("small", episodes=120, demos=100, image_size=64,
                     mae=dict(image_size=64, patch_size=8, depth=6, steps=600, batch_size=64, pool="keypoints"),
                     model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=16, batch_size=64,
-                    eval_episodes=50, temporal_ensemble=0.01),
+                    eval_episodes=50, temporal_ensemble=0.01, parallel_arms=2),
     "full": Preset("full", episodes=2000, demos=500, image_size=128,
                    mae=dict(arch="vit_small", image_size=128, patch_size=16, depth=None, steps=50_000, batch_size=256),
                    model=dict(context_length=16), pretrain_epochs=300, finetune_epochs=300, batch_size=1024,
                    eval_episodes=200, workers=8),
 }
+DEFAULT_PRESET = "quick"
+"""What ``rpt-torchrl pipeline`` runs without ``--preset``: the smallest size that learns pick."""
 PRETRAIN_TASKS = ("pick", "bin_pick")
 ARMS = ("rpt", "scratch", "act", "diffusion")
 """What the pipeline can fine-tune and evaluate on the same demonstrations and layouts: RPT
@@ -158,8 +169,9 @@ def _flat(prefix: str, fields: dict[str, Any]) -> dict[str, Any]:
     return {f"{prefix}.{k}": v for k, v in fields.items()}
 
 
-def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "pick", encoder: str | None = None,
-                 seed: int = 0, arms: Sequence[str] = DEFAULT_ARMS, progress: bool = True,
+def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task: str = "pick",
+                 encoder: str | None = None, seed: int = 0, arms: Sequence[str] = DEFAULT_ARMS,
+                 parallel_arms: int | None = None, progress: bool = True,
                  echo: Callable[[str], None] = log.info) -> dict[str, Any]:
     """Runs (or resumes) the pipeline into ``out``; returns the report (also ``out/report.json``).
 
@@ -168,13 +180,16 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     the same ``out`` are refused.
 
     Keyword Args:
-        preset: ``tiny``, ``small`` or ``full`` (:data:`PRESETS`). Defaults to ``"tiny"``.
+        preset: ``tiny``, ``quick``, ``small`` or ``full`` (:data:`PRESETS`). Defaults to
+            ``"quick"`` (:data:`DEFAULT_PRESET`).
         task: the fine-tuning and evaluation task. Defaults to ``"pick"``.
         encoder: ``mvp:PATH`` to use an MVP checkpoint instead of training an MAE encoder.
             Defaults to ``None`` (in-domain MAE).
         seed: training seed (collection and evaluation seeds are fixed per task). Defaults to 0.
         arms: the policies to fine-tune and evaluate, from :data:`ARMS`. Defaults to
             :data:`DEFAULT_ARMS` (RPT and scratch).
+        parallel_arms: arms fine-tuned and evaluated side by side (:attr:`Preset.parallel_arms`).
+            Defaults to ``None`` (the preset's).
         progress: show progress bars. Defaults to ``True``.
         echo: called with one line per stage. Defaults to logging at INFO level.
 
@@ -183,10 +198,8 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
         ValueError: an unknown ``preset``.
     """
     from rpt_torchrl.data import CollectConfig, collect
-    from rpt_torchrl.evaluate import EVAL_SEED, evaluate
     from rpt_torchrl.models import RPTConfig
     from rpt_torchrl.train import TrainConfig, pretrain
-    from rpt_torchrl.train.finetune import finetune
     from rpt_torchrl.vision import MAEConfig, encode_dataset, pretrain_mae
 
     if preset not in PRESETS:
@@ -202,16 +215,17 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     timings_file = out / "timings.json"
     earlier = json.loads(timings_file.read_text()) if timings_file.exists() else {}
 
-    def stage(name: str, directory: pathlib.Path, settings: dict[str, Any], fn: Callable[[], Any]) -> Any:
-        start = time.perf_counter()
-        done, result = run_stage(name, directory, settings, fn)
-        seconds = round(time.perf_counter() - start, 1)
-        recorded = read_stage_record(directory)["seconds"]
-        # A stage found done keeps the time it took when it ran.
-        timings[name] = {"seconds": earlier.get(name, {}).get("seconds", seconds) if recorded is None else recorded,
-                         "skipped": done}
+    def record(stages: dict[str, dict[str, Any]]) -> None:
+        for name, timing in stages.items():
+            # A stage found done keeps the time it took when it ran.
+            seconds = timing["seconds"] if timing["seconds"] is not None else earlier.get(name, {}).get("seconds", 0.0)
+            timings[name] = {"seconds": seconds, "skipped": timing["skipped"]}
+            echo(f"{name}: {'already done' if timing['skipped'] else 'done'} ({seconds:.0f} s)")
         write_json_atomic(timings_file, {**earlier, **timings})
-        echo(f"{name}: {'already done' if done else 'done'} ({seconds:.0f} s)")
+
+    def stage(name: str, directory: pathlib.Path, settings: dict[str, Any], fn: Callable[[], Any]) -> Any:
+        done, result = timed_stage(name, directory, settings, fn)
+        record({name: done})
         return result
 
     tasks = list(dict.fromkeys([*PRETRAIN_TASKS, task]))
@@ -246,34 +260,24 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
                            progress=progress))
     ft_train = dataclasses.replace(train, epochs=p.finetune_epochs, warmup_epochs=p.finetune_epochs / 6)
     finetuned = arms
-    for name in finetuned:
-        method = name if name in ("act", "diffusion") else "rpt"
-        init = out / "pretrain" if name == "rpt" else "scratch"
-        if method == "rpt":
-            settings = {"data": str(out / "encoded" / task), "init": str(init), "demos": p.demos,
-                        "mask_past": list(p.mask_past), **trunk, "epochs": p.finetune_epochs,
-                        "batch_size": p.batch_size, "seed": seed}
-        else:  # a peer: its own architecture (defaults), RPT's chunk and training length
-            settings = {"data": str(out / "encoded" / task), "method": method, "demos": p.demos,
-                        "chunk_size": model.chunk_size, "epochs": p.finetune_epochs, "batch_size": p.batch_size,
-                        "seed": seed}
-        stage(f"finetune {name}", out / f"finetune_{name}", settings,
-              lambda init=init, name=name, method=method: finetune(
-                  out / "encoded" / task, out / f"finetune_{name}", method=method, init=init, episodes=p.demos,
-                  mask_past=p.mask_past if method == "rpt" else (),
-                  chunk_size=None if method == "rpt" else model.chunk_size,
-                  model_config=model if init == "scratch" and method == "rpt" else None, train_config=ft_train,
-                  resume=True, progress=progress))
+    jobs = {name: dict(out=out, name=name, preset=p, task=task, seed=seed, model=model, train=ft_train,
+                       progress=progress) for name in finetuned}
+    side_by_side = min(p.parallel_arms if parallel_arms is None else parallel_arms, len(finetuned))
+    if side_by_side > 1:
+        import concurrent.futures
+        import multiprocessing
+        import os
 
-    results = {}
-    for name in finetuned:
-        dest = out / f"eval_{name}"
-        settings = {"policy": str(out / f"finetune_{name}"), "task": task, "episodes": p.eval_episodes,
-                    "seed": EVAL_SEED, "temporal_ensemble": p.temporal_ensemble, "video": 2}
-        stage(f"evaluate {name}", dest, settings, lambda name=name, dest=dest: evaluate(
-            out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest,
-            workers=p.workers, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
-        results[name] = json.loads((dest / "results.json").read_text())
+        threads = max(1, (os.cpu_count() or 1) // side_by_side)
+        with concurrent.futures.ProcessPoolExecutor(side_by_side, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(run_arm, **job, progress=False, threads=threads, workers=1): name
+                       for name, job in jobs.items()}
+            for future in concurrent.futures.as_completed(futures):
+                record(future.result())  # a failed arm raises here, the others' stages kept
+    else:
+        for job in jobs.values():
+            record(run_arm(**job))
+    results = {name: json.loads((out / f"eval_{name}" / "results.json").read_text()) for name in finetuned}
 
     from rpt_torchrl.train.importance import run_importance
 
@@ -295,6 +299,68 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = "tiny", task: str = "
     }
     write_report(report, out)
     return report
+
+
+def timed_stage(name: str, directory: pathlib.Path, settings: dict[str, Any],
+                fn: Callable[[], Any]) -> tuple[dict[str, Any], Any]:
+    """:func:`run_stage`, returning ``({"seconds", "skipped"}, result)``; a stage found done
+    reports the seconds its record holds (``None`` in records older than stage times)."""
+    start = time.perf_counter()
+    done, result = run_stage(name, directory, settings, fn)
+    seconds = read_stage_record(directory)["seconds"] if done else round(time.perf_counter() - start, 1)
+    return {"seconds": seconds, "skipped": done}, result
+
+
+def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: int, model, train,
+            progress: bool = True, threads: int | None = None, workers: int | None = None) -> dict[str, dict[str, Any]]:
+    """One arm's two stages: fine-tune ``name`` on ``out/encoded/<task>``, then evaluate it.
+
+    A function of its own so that :func:`run_pipeline` can run arms in processes side by side.
+
+    Keyword Args:
+        out: the pipeline directory.
+        name: an arm of :data:`ARMS`.
+        preset: the run's sizes.
+        task: the fine-tuning and evaluation task.
+        seed: training seed.
+        model: the :class:`~rpt_torchrl.models.RPTConfig` of the scratch arm (and the chunk size).
+        train: the fine-tuning :class:`~rpt_torchrl.train.TrainConfig`.
+        progress: progress bars. Defaults to ``True``.
+        threads: torch threads in this process. Defaults to ``None`` (torch's choice).
+        workers: evaluation envs (``1``: in this process). Defaults to ``None`` (the preset's).
+
+    Returns:
+        ``{stage name: {"seconds", "skipped"}}`` for ``finetune <name>`` and ``evaluate <name>``.
+    """
+    from rpt_torchrl.evaluate import EVAL_SEED, evaluate
+    from rpt_torchrl.train.finetune import finetune
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    p, workers = preset, workers or preset.workers
+    method = name if name in ("act", "diffusion") else "rpt"
+    init = out / "pretrain" if name == "rpt" else "scratch"
+    common = {"data": str(out / "encoded" / task), "demos": p.demos, "epochs": p.finetune_epochs,
+              "batch_size": p.batch_size, "seed": seed}
+    if method == "rpt":
+        settings = {**common, "init": str(init), "mask_past": list(p.mask_past), **_flat("model", p.model)}
+    else:  # a peer: its own architecture (defaults), RPT's chunk and training length
+        settings = {**common, "method": method, "chunk_size": model.chunk_size}
+    timings = {}
+    timings[f"finetune {name}"], _ = timed_stage(f"finetune {name}", out / f"finetune_{name}", settings, lambda: finetune(
+        out / "encoded" / task, out / f"finetune_{name}", method=method, init=init, episodes=p.demos,
+        mask_past=p.mask_past if method == "rpt" else (), chunk_size=None if method == "rpt" else model.chunk_size,
+        model_config=model if init == "scratch" and method == "rpt" else None, train_config=train, resume=True,
+        progress=progress))
+    dest = out / f"eval_{name}"
+    settings = {"policy": str(out / f"finetune_{name}"), "task": task, "episodes": p.eval_episodes,
+                "seed": EVAL_SEED, "temporal_ensemble": p.temporal_ensemble, "video": 2}
+    timings[f"evaluate {name}"], _ = timed_stage(f"evaluate {name}", dest, settings, lambda: evaluate(
+        out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest, workers=workers,
+        parallel=workers > 1, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
+    return timings
 
 
 def write_report(report: dict[str, Any], out: str | pathlib.Path) -> None:

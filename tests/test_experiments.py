@@ -241,3 +241,18 @@ def test_finetune_steps_of_a_peer_arm(tmp_path):
     assert fine.argv[fine.argv.index("--method") + 1] == "act" and "--init" not in fine.argv
     assert fine.argv[fine.argv.index("--seed") + 1] == "2" and fine.argv[fine.argv.index("--lr") + 1] == "0.001"
     assert fine.argv[fine.argv.index("--config") + 1] == "kl_weight=1"
+
+
+def test_a_saved_point_is_restored_and_not_run_again(tmp_path):
+    run, store = tmp_path / "work" / "rpt_25", tmp_path / "results" / "points"
+    (run / "finetune").mkdir(parents=True)
+    (run / "eval").mkdir()
+    (run / "finetune" / "summary.json").write_text(json.dumps({"finished": True, "step": 7}))
+    (run / "eval" / "results.json").write_text(json.dumps({"episodes": 70, "successes": 30}))
+    grid.save_point(run, store)
+    assert json.loads((store / "rpt_25" / "results.json").read_text())["successes"] == 30
+    fresh = tmp_path / "other_machine" / "rpt_25"  # the work directory is gone
+    assert grid.restore_point(fresh, store) and not grid.restore_point(fresh, store)
+    steps = grid.finetune_steps(data=["d"], init="scratch", run=fresh, task="pick", episodes=25, epochs=3,
+                                eval_episodes=70)
+    assert all(step.finished() for step in steps)

@@ -235,16 +235,16 @@ class _FakeStages:
 def test_a_stage_is_done_iff_its_record_holds_the_same_settings(tmp_path, monkeypatch):
     fake = _FakeStages(monkeypatch)
     out = tmp_path / "pipe"
-    first = pipeline.run_pipeline(out, progress=False)
-    everything = ["collect", "collect", "vision", "encode", "encode", "pretrain", "finetune", "finetune",
-                  "evaluate", "evaluate"]
+    first = pipeline.run_pipeline(out, progress=False, parallel_arms=1)
+    everything = ["collect", "collect", "vision", "encode", "encode", "pretrain", "finetune", "evaluate",
+                  "finetune", "evaluate"]  # one arm's chain after the other
     assert fake.calls == everything
     assert not any(t["skipped"] for t in first["timings"].values())
     record = json.loads((out / "vision" / "stage.json").read_text())
     assert record["stage"] == "vision (MAE)" and record["settings"]["mae.seed"] == 0
     # a finished pipeline: the rerun redoes nothing and reports the same
     fake.calls.clear()
-    again = pipeline.run_pipeline(out, progress=False)
+    again = pipeline.run_pipeline(out, progress=False, parallel_arms=1)
     assert fake.calls == []
     assert all(t["skipped"] for t in again["timings"].values())
     assert again["success_rate"] == first["success_rate"]
@@ -252,7 +252,7 @@ def test_a_stage_is_done_iff_its_record_holds_the_same_settings(tmp_path, monkey
     # other settings in the same directory are refused, naming the field
     with pytest.raises(SettingsMismatchError, match=r"vision \(MAE\)'\) was made with other settings "
                                                     r"\(mae\.seed: recorded 0, asked 1\)"):
-        pipeline.run_pipeline(out, seed=1, progress=False)
+        pipeline.run_pipeline(out, seed=1, progress=False, parallel_arms=1)
     assert fake.calls == []
 
 
@@ -260,19 +260,19 @@ def test_a_stopped_pipeline_resumes_at_the_stage_it_stopped_in(tmp_path, monkeyp
     fake = _FakeStages(monkeypatch)
     fake.fail = "finetune"
     with pytest.raises(KeyboardInterrupt):
-        pipeline.run_pipeline(tmp_path, progress=False)
+        pipeline.run_pipeline(tmp_path, progress=False, parallel_arms=1)
     assert not (tmp_path / "finetune_rpt" / "stage.json").exists()
     fake.calls.clear()
     fake.fail = None
-    report = pipeline.run_pipeline(tmp_path, progress=False)
-    assert fake.calls == ["finetune", "finetune", "evaluate", "evaluate"]
+    report = pipeline.run_pipeline(tmp_path, progress=False, parallel_arms=1)
+    assert fake.calls == ["finetune", "evaluate", "finetune", "evaluate"]
     assert [n for n, t in report["timings"].items() if not t["skipped"]] == [
-        "finetune rpt", "finetune scratch", "evaluate rpt", "evaluate scratch"]
+        "finetune rpt", "evaluate rpt", "finetune scratch", "evaluate scratch"]
 
 
 def test_a_run_from_before_stage_records_resumes_without_training_its_encoder_again(tmp_path, monkeypatch):
     fake = _FakeStages(monkeypatch)
-    pipeline.run_pipeline(tmp_path, progress=False)
+    pipeline.run_pipeline(tmp_path, progress=False, parallel_arms=1)
     vision = json.loads((tmp_path / "vision" / "stage.json").read_text())["settings"]
     for record in tmp_path.glob("**/stage.json"):
         record.unlink()
@@ -280,7 +280,7 @@ def test_a_run_from_before_stage_records_resumes_without_training_its_encoder_ag
     mae = {k.removeprefix("mae."): v for k, v in vision.items() if k.startswith("mae.")}
     (tmp_path / "vision" / "stage.json").write_text(json.dumps({"mae": mae, "data": vision["data"]}))
     fake.calls.clear()
-    pipeline.run_pipeline(tmp_path, progress=False)
+    pipeline.run_pipeline(tmp_path, progress=False, parallel_arms=1)
     assert "vision" not in fake.calls and fake.calls.count("finetune") == 2
 
 
