@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from rpt_torchrl.stats import hierarchical_bootstrap, newcombe_difference, paired_difference, wilson_interval
+
+from grid import save_rate_figure, write_table_files  # noqa: E402  (experiments/ is on sys.path: scripts import it so)
 
 
 def outcomes(evaluations: Sequence[pathlib.Path]) -> np.ndarray | None:
@@ -113,18 +114,9 @@ def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: d
             lines.append(f"| {d[x_name]} | {d['arms']} | {_percent(d['difference'])} | {_percent(low)} to "
                          f"{_percent(high)} | {_percent(n_low)} to {_percent(n_high)} | "
                          f"{'**yes**' if d['established'] else 'no'} |")
-    if notes:
-        lines += ["", notes]
-    if missing:
-        lines += ["", f"Not measured yet (rerun the command to run them): {', '.join(missing)}."]
-    if commands:
-        lines += ["", "<details><summary>every command</summary>", "", "```bash", *commands, "```", "</details>"]
-    lines.append("")
-    results.mkdir(parents=True, exist_ok=True)
     table = {"title": title, "command": shlex.join(argv), "machine": machine, "rows": rows, "differences": diffs,
              "not_measured": missing}
-    write_text_atomic(results / "table.md", "\n".join(lines))
-    write_json_atomic(results / "table.json", table)
+    write_table_files(results, lines, table, notes=notes, missing=missing, commands=commands)
     return table
 
 
@@ -150,14 +142,4 @@ def plot_comparison(path: pathlib.Path, rows: Sequence[dict[str, Any]], *, x_nam
     ax.set_xscale("log")
     ticks = sorted({r[x_name] for r in rows})
     ax.set_xticks(ticks, [str(t) for t in ticks])
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("success rate (95% CI)")
-    ax.set_ylim(0, 1)
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    try:
-        save_figure_atomic(fig, path, dpi=120)
-    finally:
-        plt.close(fig)
+    save_rate_figure(fig, ax, path, xlabel=xlabel, title=title, legend=True)

@@ -274,19 +274,28 @@ def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[J
         lines.append("| " + " | ".join(str(row[c]) for c in columns) +
                      f" | {row['successes']}/{row['episodes']} | {row['success_rate']:.1%} | {low:.1%}–{high:.1%}"
                      f" | {loss} | {row['finetune_steps']} |")
+    notes = "\n\n".join(n for n in (notes, f"Evaluation seeds {EVAL_SEED}.. (unseen layouts; `rpt-torchrl evaluate` "
+                                           "refuses any overlap with the demonstrations' seeds).") if n)
+    write_table_files(results, lines, {"title": title, "command": shlex.join(argv), "machine": machine_description(),
+                                       "rows": rows, "not_measured": missing},
+                      notes=notes, missing=missing, commands=[step.command for job in jobs for step in job.steps])
+    return rows
+
+
+def write_table_files(results: pathlib.Path, lines: list[str], table: dict[str, Any], *, notes: str = "",
+                      missing: Sequence[str] = (), commands: Sequence[str] = ()) -> None:
+    """``table.md`` (``lines``, the notes, what is not measured yet, every command) and ``table.json``, atomically."""
+    lines = list(lines)
     if notes:
         lines += ["", notes]
     if missing:
         lines += ["", f"Not measured yet (rerun the command to run them): {', '.join(missing)}."]
-    lines += ["", f"Evaluation seeds {EVAL_SEED}.. (unseen layouts; `rpt-torchrl evaluate` refuses any overlap "
-              "with the demonstrations' seeds).", "", "<details><summary>every command</summary>", "", "```bash"]
-    lines += [step.command for job in jobs for step in job.steps]
-    lines += ["```", "</details>", ""]
+    if commands:
+        lines += ["", "<details><summary>every command</summary>", "", "```bash", *commands, "```", "</details>"]
+    lines.append("")
+    results.mkdir(parents=True, exist_ok=True)
     write_text_atomic(results / "table.md", "\n".join(lines))
-    write_json_atomic(results / "table.json", {"title": title, "command": shlex.join(argv),
-                                               "machine": machine_description(), "rows": rows,
-                                               "not_measured": missing})
-    return rows
+    write_json_atomic(results / "table.json", table)
 
 
 def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[str, Any]]]], *, xlabel: str,
@@ -312,12 +321,19 @@ def plot_rates(path: pathlib.Path, series: dict[str, tuple[list[Any], list[dict[
                     linestyle="none" if categorical else "-")
         if categorical:
             ax.set_xticks(range(len(xs)), [str(x) for x in xs])
+    save_rate_figure(fig, ax, path, xlabel=xlabel, title=title, legend=len(names) > 1)
+
+
+def save_rate_figure(fig, ax, path: pathlib.Path, *, xlabel: str, title: str, legend: bool) -> None:
+    """Labels a success-rate plot (y from 0 to 1), writes it atomically and closes it."""
+    import matplotlib.pyplot as plt
+
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (95% CI)")
     ax.set_ylim(0, 1)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
-    if len(names) > 1:
+    if legend:
         ax.legend(fontsize=8)
     fig.tight_layout()
     try:
