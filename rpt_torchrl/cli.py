@@ -158,7 +158,8 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
     from rpt_torchrl.pipeline import run_pipeline
 
     report = run_pipeline(args.out, preset=args.preset, task=args.task, encoder=args.encoder, seed=args.seed,
-                          arms=args.arms, parallel_arms=args.parallel_arms, progress=not args.quiet, echo=print)
+                          arms=args.arms, parallel_arms=args.parallel_arms, progress=not args.quiet, echo=print,
+                          device=args.device)
     for name, r in report["success_rate"].items():
         low, high = r["ci95"]
         print(f"{name}: {args.task} success {r['successes']}/{r['episodes']} = "
@@ -179,7 +180,7 @@ def _cmd_pretrain_vision(args: argparse.Namespace) -> int:
         lr=args.lr, seed=args.seed, threads=args.threads, save_every=args.save_every,
         mask_ratio=args.mask_ratio, norm_pix_loss=not args.no_norm_pix_loss, pool=args.pool,
     )
-    result = pretrain_mae(args.data, args.out, config, progress=not args.quiet)
+    result = pretrain_mae(args.data, args.out, config, progress=not args.quiet, device=args.device, bf16=args.bf16)
     losses = result["losses"]
     print(
         f"{args.out}: MAE {config.arch} (depth {config.depth or 'named'}) {config.image_size}px/patch "
@@ -194,7 +195,7 @@ def _cmd_encode(args: argparse.Namespace) -> int:
     from rpt_torchrl.vision import encode_dataset
 
     meta = encode_dataset(args.data, args.out, args.encoder, batch_size=args.batch_size, pool=args.pool,
-                          keep_images=args.keep_images, progress=not args.quiet)
+                          keep_images=args.keep_images, progress=not args.quiet, device=args.device)
     enc = meta["encoder"]
     print(
         f"{args.out}: {meta['num_steps']} steps encoded by {enc['name']} ({enc['pool']} pool, "
@@ -203,13 +204,14 @@ def _cmd_encode(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_config(args: argparse.Namespace):
+def _train_config(args: argparse.Namespace, device: Any):
+    from rpt_torchrl.device import use_bf16
     from rpt_torchrl.train import TrainConfig
 
     return TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         warmup_epochs=args.epochs / 6 if args.warmup_epochs is None else args.warmup_epochs,
-        val_fraction=args.val_fraction, seed=args.seed, bf16=args.bf16,
+        val_fraction=args.val_fraction, seed=args.seed, bf16=use_bf16(device, args.bf16),
         logger=args.logger,
     )
 
@@ -223,9 +225,9 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    info = init_distributed()
+    info = init_distributed(args.device)
     summary = pretrain(args.data, args.out, model_config=RPTConfig(**parse_overrides(args.config)),
-                       train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
+                       train_config=_train_config(args, info.device), resume=args.resume, stop_after=args.stop_after,
                        progress=not args.quiet, dist_info=info)
     if info.is_main:
         val = summary["validation"] or {}
@@ -238,10 +240,12 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _cmd_finetune(args: argparse.Namespace) -> int:
+    from rpt_torchrl.device import resolve_device
     from rpt_torchrl.models import RPTConfig, parse_overrides, parse_trainable
     from rpt_torchrl.peers import PEER_CONFIGS
     from rpt_torchrl.train.finetune import SCRATCH, finetune
 
+    device = resolve_device(args.device)
     if args.threads:
         import torch
 
@@ -257,8 +261,8 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
                        episodes=args.episodes, mask_past=tuple(args.mask_past),
                        model_config=RPTConfig(**overrides) if init == SCRATCH and args.method == "rpt" else None,
                        peer_config=peer_class(**overrides) if peer_class else None,
-                       train_config=_train_config(args), resume=args.resume, stop_after=args.stop_after,
-                       progress=not args.quiet)
+                       train_config=_train_config(args, device), resume=args.resume, stop_after=args.stop_after,
+                       progress=not args.quiet, device=device)
     val = summary["validation"]
     state = "finished" if summary["finished"] else "stopped (resume with --resume)"
     arm = args.method if args.method != "rpt" else summary["init"]
@@ -279,7 +283,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate(args.policy, task=args.task, episodes=args.episodes, seed=args.seed, out=args.out,
                       workers=args.workers, replan_interval=args.replan_interval,
                       temporal_ensemble=args.temporal_ensemble, video=args.video, encoder=args.encoder,
-                      progress=not args.quiet)
+                      progress=not args.quiet, device=args.device)
     low, high = result["ci95"]
     print(f"{args.task}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
           f"(95% CI {low:.1%}-{high:.1%}), seeds {result['seeds'][0]}..{result['seeds'][1]}, "
@@ -289,6 +293,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 # Each subcommand's options. They run when the subcommand is used, so their imports (and the
 # torch / MuJoCo imports behind them) never slow down another command or the top-level help.
+
+def _device_option(parser: argparse.ArgumentParser) -> None:
+    """``--device``, the same on every stage that computes (checked by rpt_torchrl.device.resolve_device)."""
+    parser.add_argument("--device", default="auto", metavar="auto|cpu|cuda[:K]",
+                        help="where it runs: auto (a CUDA device when there is one, else the CPU), cpu, cuda "
+                             "or cuda:K")
+
+
+def _bf16_option(parser: argparse.ArgumentParser) -> None:
+    """``--bf16`` / ``--no-bf16``; unset, the device decides (rpt_torchrl.device.use_bf16)."""
+    parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                        help="bfloat16 autocast (default: on a CUDA device, off on the CPU)")
+
 
 def _render_options(parser: argparse.ArgumentParser) -> None:
     from rpt_torchrl.envs import make_env
@@ -346,6 +363,7 @@ def _pipeline_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arms", nargs="+", default=list(d["arms"]), choices=list(ARMS),
                         help="policies fine-tuned and evaluated on the same demonstrations and layouts: rpt, "
                              "scratch (same network, no pre-training), act and diffusion (TorchRL's)")
+    _device_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=_cmd_pipeline)
 
@@ -376,6 +394,8 @@ def _pretrain_vision_options(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (default: torch's own; 1 is faster on a busy 2-core box)")
     parser.add_argument("--save-every", type=int, default=d.save_every,
                         help="also write the encoder every N steps (default: at the end only)")
+    _device_option(parser)
+    _bf16_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--verbose", action="store_true", help="log progress messages")
     parser.set_defaults(func=_cmd_pretrain_vision)
@@ -394,6 +414,7 @@ def _encode_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-images", action="store_true", help="keep the camera images next to the latents")
     parser.add_argument("--batch-size", type=int, default=d["batch_size"],
                         help="steps per encoder call (one image per camera each)")
+    _device_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_encode)
 
@@ -416,12 +437,13 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
                         help="linear warm-up length (default: a sixth of --epochs, as the paper's 50/300)")
     parser.add_argument("--val-fraction", type=float, default=d.val_fraction, help="share of episodes held out")
     parser.add_argument("--seed", type=int, default=d.seed, help="seeds the initialisation, the split and sampling")
-    parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
+    _bf16_option(parser)
     parser.add_argument("--logger", default=d.logger, choices=list(LOGGERS), help="where the losses are logged")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many steps, to resume later (default: run to the end)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    _device_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -475,6 +497,7 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
                         help="the encoder file, if it moved since encoding (default: the recorded one)")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch threads of the policy process (0: torch's default)")
+    _device_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_evaluate)
 

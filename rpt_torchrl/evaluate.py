@@ -78,6 +78,7 @@ def evaluate(
     parallel: bool = True,
     env_options: dict[str, Any] | None = None,
     progress: bool = True,
+    device: str | torch.device = "auto",
 ) -> dict[str, Any]:
     """Success rate of a fine-tuned actor on ``episodes`` seeded episodes, with a 95% Wilson interval.
 
@@ -91,7 +92,7 @@ def evaluate(
         episodes: number of evaluation episodes.
         seed: base seed of the evaluation episodes.
         out: output directory.
-        workers: env workers (``ParallelEnv`` processes, each with its own encoder copy).
+        workers: env workers (``ParallelEnv`` processes; on the CPU each with its own encoder copy).
         replan_interval: actions executed per chunk (default: the chunk size, as in the paper).
         temporal_ensemble: ensemble every step's chunk with this decay instead.
         video: episodes to record.
@@ -100,14 +101,23 @@ def evaluate(
         env_options: further :func:`~rpt_torchrl.envs.make_env` options (``benchmarks/evaluate.py``
             runs the old rendering and reset path with them); not recorded as a setting, since
             the env's numbers are the same either way.
+        progress: show a progress bar. Defaults to ``True``.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`):
+            where the actor runs. On CUDA the frozen ViT runs there too, once per step on the frames
+            of all workers (:func:`~rpt_torchrl.policy.batched_policy_env`'s ``device``), while the
+            workers render on their CPUs; on the CPU each worker encodes its own frames. Recorded in
+            ``results.json``, not a setting of the evaluation. Defaults to ``"auto"`` (CUDA when there is one).
     """
     from rpt_torchrl.data.format import read_meta
+    from rpt_torchrl.device import resolve_device
     from rpt_torchrl.policy import batched_policy_env, make_policy
     from rpt_torchrl.train.finetune import actor_inputs, load_actor
     from rpt_torchrl.vision import load_encoder
     from rpt_torchrl.viz import save_gif, side_by_side
 
+    device = resolve_device(device)
     actor, payload = load_actor(policy_run)
+    actor.to(device)
     identity = payload["encoder"] or {}
     spec = encoder or identity.get("spec")
     if spec is None:
@@ -127,7 +137,9 @@ def evaluate(
     env = batched_policy_env(task, num_envs=min(workers, episodes), episodes=episodes, seed=seed, parallel=parallel,
                              encoder=vision, context_length=context_length, cameras=cameras,
                              image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"],
-                             env_options=env_options)
+                             env_options=env_options,
+                             # on the CPU, today's path: the workers encode their own frames side by side
+                             device=device if device.type != "cpu" else None)
     policy = make_policy(actor, chunk_size=actor.chunk_size, replan_interval=replan_interval,
                          temporal_ensemble=temporal_ensemble)
     start = time.perf_counter()
@@ -153,7 +165,7 @@ def evaluate(
         "trainable": str(payload["trainable"]), "episodes": len(records), "successes": successes,
         "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
         "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,
-        "temporal_ensemble": temporal_ensemble, "encoder": identity, "workers": workers,
+        "temporal_ensemble": temporal_ensemble, "encoder": identity, "workers": workers, "device": str(device),
         "elapsed_s": round(elapsed, 1), "steps": sum(r["steps"] for r in records),
         "train_demos": len(payload["demos"]["train"]), "per_episode": records, "videos": videos,
     }

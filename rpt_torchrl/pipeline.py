@@ -17,10 +17,13 @@ import logging
 import pathlib
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from rpt_torchrl.identity import check_identity
+
+if TYPE_CHECKING:  # torch loads on the first run, not when the command line is built
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +78,7 @@ PRESETS = {
                    pretrain_epochs=3, finetune_epochs=6, batch_size=32, eval_episodes=6, parallel_arms=2),
     "quick": Preset("quick", episodes=60, demos=50, image_size=64,
                     mae=dict(image_size=64, patch_size=8, depth=6, steps=300, batch_size=64, pool="keypoints"),
-                    model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=20, batch_size=64,
+                    model=dict(context_length=8), pretrain_epochs=8, finetune_epochs=32, batch_size=64,
                     eval_episodes=50, temporal_ensemble=0.01, parallel_arms=2),
     "small": Preset("small", episodes=120, demos=100, image_size=64,
                     mae=dict(image_size=64, patch_size=8, depth=6, steps=600, batch_size=64, pool="keypoints"),
@@ -172,7 +175,7 @@ def _flat(prefix: str, fields: dict[str, Any]) -> dict[str, Any]:
 def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task: str = "pick",
                  encoder: str | None = None, seed: int = 0, arms: Sequence[str] = DEFAULT_ARMS,
                  parallel_arms: int | None = None, progress: bool = True,
-                 echo: Callable[[str], None] = log.info) -> dict[str, Any]:
+                 echo: Callable[[str], None] = log.info, device: str | torch.device = "auto") -> dict[str, Any]:
     """Runs (or resumes) the pipeline into ``out``; returns the report (also ``out/report.json``).
 
     Each stage is done iff its output directory holds a stage record with the same settings
@@ -192,16 +195,25 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
             Defaults to ``None`` (the preset's).
         progress: show progress bars. Defaults to ``True``.
         echo: called with one line per stage. Defaults to logging at INFO level.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`),
+            where every stage after collection runs (MAE, encoding, pre-training, fine-tuning,
+            evaluation's actor and, on CUDA, its encoder); training stages use bf16 autocast on CUDA
+            (:func:`~rpt_torchrl.device.use_bf16`). Recorded in the report, not in the stages'
+            settings: finished stages stay done on another machine (a training stage stopped midway
+            resumes on the kind of device it started on: its checkpoint holds its precision and that
+            device's random state). Defaults to ``"auto"`` (CUDA when there is one).
 
     Raises:
         SettingsMismatchError: ``out`` holds a stage made with other settings.
-        ValueError: an unknown ``preset``.
+        ValueError: an unknown ``preset`` or a device this machine does not have.
     """
     from rpt_torchrl.data import CollectConfig, collect
+    from rpt_torchrl.device import resolve_device, use_bf16
     from rpt_torchrl.models import RPTConfig
     from rpt_torchrl.train import TrainConfig, pretrain
     from rpt_torchrl.vision import MAEConfig, encode_dataset, pretrain_mae
 
+    device = resolve_device(device)
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}.")
     arms = tuple(dict.fromkeys(arms))
@@ -242,27 +254,30 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
         spec = str(out / "vision" / "encoder.pt")
         stage("vision (MAE)", out / "vision",
               {"data": [str(out / "data" / t) for t in PRETRAIN_TASKS], **_flat("mae", _mae_settings(mae))},
-              lambda: pretrain_mae([out / "data" / t for t in PRETRAIN_TASKS], spec, mae, progress=progress))
+              lambda: pretrain_mae([out / "data" / t for t in PRETRAIN_TASKS], spec, mae, progress=progress,
+                                   device=device))
     else:
         spec = encoder
     for t in tasks:
         stage(f"encode {t}", out / "encoded" / t, {"source": str(out / "data" / t), "encoder": spec},
-              lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress))
+              lambda t=t: encode_dataset(out / "data" / t, out / "encoded" / t, spec, progress=progress,
+                                         device=device))
 
     model = RPTConfig(**p.model)
     train = TrainConfig(epochs=p.pretrain_epochs, batch_size=p.batch_size, warmup_epochs=p.pretrain_epochs / 6,
-                        seed=seed)
+                        seed=seed, bf16=use_bf16(device))
     pretrain_data = [out / "encoded" / t for t in PRETRAIN_TASKS]
     trunk = _flat("model", p.model)
     stage("pretrain", out / "pretrain", {"data": [str(d) for d in pretrain_data], **trunk,
                                          "epochs": p.pretrain_epochs, "batch_size": p.batch_size, "seed": seed},
           lambda: pretrain(pretrain_data, out / "pretrain", model_config=model, train_config=train, resume=True,
-                           progress=progress))
+                           progress=progress, device=device))
     ft_train = dataclasses.replace(train, epochs=p.finetune_epochs, warmup_epochs=p.finetune_epochs / 6)
     finetuned = arms
     jobs = {name: dict(out=out, name=name, preset=p, task=task, seed=seed, model=model, train=ft_train,
-                       progress=progress) for name in finetuned}
+                       device=str(device)) for name in finetuned}
     side_by_side = min(p.parallel_arms if parallel_arms is None else parallel_arms, len(finetuned))
+    arms_start = time.perf_counter()
     if side_by_side > 1:
         import concurrent.futures
         import multiprocessing
@@ -276,8 +291,15 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
                 record(future.result())  # a failed arm raises here, the others' stages kept
     else:
         for job in jobs.values():
-            record(run_arm(**job))
+            record(run_arm(**job, progress=progress))
     results = {name: json.loads((out / f"eval_{name}" / "results.json").read_text()) for name in finetuned}
+    arm_stages = [n for n in timings if n.split(" ", 1)[0] in ("finetune", "evaluate")]
+    arms_wall = sum(timings[n]["seconds"] for n in arm_stages)
+    if side_by_side > 1:  # the chains overlapped: their wall time, not their sum
+        ran = any(not timings[n]["skipped"] for n in arm_stages)
+        previous = out / "report.json"
+        arms_wall = round(time.perf_counter() - arms_start, 1) if ran or not previous.exists() else \
+            json.loads(previous.read_text()).get("arms_wall_seconds", arms_wall)
 
     from rpt_torchrl.train.importance import run_importance
 
@@ -292,7 +314,9 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
         "eval_seeds": results[finetuned[0]]["seeds"], "train_seed": seed, "arms": list(finetuned),
         "pretrain": _summary(out / "pretrain"), "finetune": {n: _summary(out / f"finetune_{n}") for n in finetuned},
         "input_importance": importance, "timings": timings, "total_seconds": round(sum(t["seconds"] for t in timings.values()), 1),
-        "preset_settings": dataclasses.asdict(p), "machine": machine_description(),
+        "arms_wall_seconds": arms_wall, "parallel_arms": side_by_side,
+        "wall_seconds": round(sum(t["seconds"] for n, t in timings.items() if n not in arm_stages) + arms_wall, 1),
+        "preset_settings": dataclasses.asdict(p), "machine": machine_description(), "device": str(device),
         "command": f"rpt-torchrl pipeline --preset {preset} --task {task} --out {out}"
                    + (f" --encoder {encoder}" if encoder else "") + (f" --seed {seed}" if seed else "")
                    + (f" --arms {' '.join(finetuned)}" if finetuned != DEFAULT_ARMS else ""),
@@ -312,7 +336,8 @@ def timed_stage(name: str, directory: pathlib.Path, settings: dict[str, Any],
 
 
 def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: int, model, train,
-            progress: bool = True, threads: int | None = None, workers: int | None = None) -> dict[str, dict[str, Any]]:
+            progress: bool = True, threads: int | None = None, workers: int | None = None,
+            device: str = "auto") -> dict[str, dict[str, Any]]:
     """One arm's two stages: fine-tune ``name`` on ``out/encoded/<task>``, then evaluate it.
 
     A function of its own so that :func:`run_pipeline` can run arms in processes side by side.
@@ -328,6 +353,8 @@ def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: in
         progress: progress bars. Defaults to ``True``.
         threads: torch threads in this process. Defaults to ``None`` (torch's choice).
         workers: evaluation envs (``1``: in this process). Defaults to ``None`` (the preset's).
+        device: where fine-tuning and the evaluated actor run (a string: arms may run in spawned
+            processes). Defaults to ``"auto"``.
 
     Returns:
         ``{stage name: {"seconds", "skipped"}}`` for ``finetune <name>`` and ``evaluate <name>``.
@@ -353,13 +380,13 @@ def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: in
         out / "encoded" / task, out / f"finetune_{name}", method=method, init=init, episodes=p.demos,
         mask_past=p.mask_past if method == "rpt" else (), chunk_size=None if method == "rpt" else model.chunk_size,
         model_config=model if init == "scratch" and method == "rpt" else None, train_config=train, resume=True,
-        progress=progress))
+        progress=progress, device=device))
     dest = out / f"eval_{name}"
     settings = {"policy": str(out / f"finetune_{name}"), "task": task, "episodes": p.eval_episodes,
                 "seed": EVAL_SEED, "temporal_ensemble": p.temporal_ensemble, "video": 2}
     timings[f"evaluate {name}"], _ = timed_stage(f"evaluate {name}", dest, settings, lambda: evaluate(
         out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest, workers=workers,
-        parallel=workers > 1, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress))
+        parallel=workers > 1, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress, device=device))
     return timings
 
 
@@ -437,8 +464,10 @@ def success_figure(report: dict[str, Any]):
 
 def _markdown(report: dict[str, Any]) -> str:
     lines = [f"# RPT pipeline report — preset `{report['preset']}`, task `{report['task']}`", "",
-             f"`{report['command']}` — {report['total_seconds'] / 60:.1f} minutes of stage time on "
-             f"{report['machine']}.", "",
+             f"`{report['command']}` — {report.get('wall_seconds', report['total_seconds']) / 60:.1f} minutes "
+             + (f"({report['total_seconds'] / 60:.1f} of stage time, {report['parallel_arms']} arms at a time) "
+                if report.get("parallel_arms", 1) > 1 else "of stage time ")
+             + f"on {report['machine']}" + (f", stages on {report['device']}" if report.get("device") else "") + ".", "",
              "| policy | success | rate | 95% CI |", "| --- | --- | --- | --- |"]
     for name, r in report["success_rate"].items():
         lines.append(f"| {name} | {r['successes']}/{r['episodes']} | {r['rate']:.1%} | "

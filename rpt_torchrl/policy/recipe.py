@@ -6,9 +6,10 @@ import functools
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, Transform, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
 from rpt_torchrl.data.episodes import EpisodeSeeder
@@ -57,36 +58,87 @@ def policy_env(
         >>> env.reset()["context", "state"].shape
         torch.Size([4, 8])
     """
+    env = rendering_env(task, pixels=encoder is not None, cameras=cameras, image_size=image_size,
+                        episode_ids=episode_ids, seed=seed, end_after_success=end_after_success,
+                        max_steps=max_steps, env_options=env_options)
+    for transform in policy_transforms(encoder, context_length=context_length, cameras=cameras,
+                                       image_mean=image_mean, image_std=image_std):
+        env.append_transform(transform)
+    return env
+
+
+def rendering_env(task: str, *, pixels: bool, cameras: Sequence[str] = CAMERAS, image_size: int = 64,
+                  episode_ids: Iterable[int] | None = None, seed: int = 0, end_after_success: int | None = 1,
+                  max_steps: int | None = None, env_options: Mapping[str, Any] | None = None) -> EnvBase:
+    """The env part of :func:`policy_env`: ``make_env`` (rendering ``cameras`` when ``pixels``) and
+    the :class:`~rpt_torchrl.data.EpisodeSeeder`; the other arguments are :func:`policy_env`'s."""
     from rpt_torchrl.envs import make_env
 
-    env = make_env(task, cameras=cameras if encoder is not None else (), image_size=image_size,
-                   from_pixels=encoder is not None, seed=seed if episode_ids is None else None,
-                   end_after_success=end_after_success, max_steps=max_steps, **(env_options or {}))
+    env = make_env(task, cameras=cameras if pixels else (), image_size=image_size, from_pixels=pixels,
+                   seed=seed if episode_ids is None else None, end_after_success=end_after_success,
+                   max_steps=max_steps, **(env_options or {}))
     if episode_ids is not None:
         env.append_transform(EpisodeSeeder(episode_ids, seed=seed))
+    return env
+
+
+def policy_transforms(encoder: nn.Module | None, *, context_length: int, cameras: Sequence[str] = CAMERAS,
+                      image_mean: Sequence[float] | None = None,
+                      image_std: Sequence[float] | None = None) -> list[Transform]:
+    """The observation part of :func:`policy_env`, in its order: the frames' latents
+    (``LatentVisionTransform``, when there is an ``encoder``), then the context window of them
+    (``SensorimotorContext`` reads the latents the first one writes)."""
+    transforms: list[Transform] = []
     if encoder is not None:
         from rpt_torchrl.vision import LatentVisionTransform
 
         norm = {k: v for k, v in (("mean", image_mean), ("std", image_std)) if v is not None}
-        env.append_transform(LatentVisionTransform(encoder, in_keys=[image_key(c) for c in cameras], **norm))
-    env.append_transform(SensorimotorContext(context_length, latent_key=None if encoder is None else LATENT_KEY))
-    return env
+        transforms.append(LatentVisionTransform(encoder, in_keys=[image_key(c) for c in cameras], **norm))
+    transforms.append(SensorimotorContext(context_length, latent_key=None if encoder is None else LATENT_KEY))
+    return transforms
+
+
+_OBSERVATION_OPTIONS = ("encoder", "context_length", "image_mean", "image_std")
+"""The :func:`policy_env` options of :func:`policy_transforms` alone (``cameras`` is both parts')."""
 
 
 def batched_policy_env(task: str, *, num_envs: int, episodes: int, seed: int, parallel: bool = True,
-                       **kwargs) -> EnvBase:
+                       device: str | torch.device | None = None, **kwargs) -> EnvBase:
     """``num_envs`` :func:`policy_env` workers sharing episodes ``0 … episodes-1`` round-robin.
 
     Worker ``w`` runs episodes ``w, w + num_envs, …``; once its share is done it runs surplus
     episodes with negative ids, which evaluation ignores. ``ParallelEnv`` (one process per
-    worker, each with its own copy of the encoder) or ``SerialEnv``.
+    worker) or ``SerialEnv``.
+
+    Keyword Args:
+        num_envs: workers.
+        episodes: episodes to share.
+        seed: episode ``i`` is seeded ``seed + i``.
+        parallel: ``ParallelEnv`` (``False``, or one worker: ``SerialEnv``). Defaults to ``True``.
+        device: where the observation transforms run. Defaults to ``None``: in each worker, on
+            its CPU, each worker with its own copy of the encoder (on a CPU the workers encode in
+            parallel). A device (a GPU): the workers only render, the batched env's outputs move
+            to ``device``, and ``LatentVisionTransform`` then ``SensorimotorContext`` run there
+            on the batched env (``TransformedEnv(ParallelEnv(...), ...)``), so one encoder call
+            takes the frames of all workers.
+        **kwargs: the other :func:`policy_env` options.
     """
-    factories = [functools.partial(policy_env, task, episode_ids=range(w, episodes, num_envs), seed=seed, **kwargs)
-                 for w in range(num_envs)]
     cls = ParallelEnv if parallel and num_envs > 1 else SerialEnv
-    if cls is ParallelEnv:
-        return ParallelEnv(num_envs, factories, mp_start_method="spawn")
-    return SerialEnv(num_envs, factories)
+    options = {"mp_start_method": "spawn"} if cls is ParallelEnv else {}
+    if device is None:
+        factories = [functools.partial(policy_env, task, episode_ids=range(w, episodes, num_envs), seed=seed,
+                                       **kwargs) for w in range(num_envs)]
+        return cls(num_envs, factories, **options)
+    observation = {k: kwargs.pop(k) for k in _OBSERVATION_OPTIONS if k in kwargs}
+    encoder = observation.pop("encoder")
+    cameras = kwargs.get("cameras", CAMERAS)
+    factories = [functools.partial(rendering_env, task, pixels=encoder is not None,
+                                   episode_ids=range(w, episodes, num_envs), seed=seed, **kwargs)
+                 for w in range(num_envs)]
+    env = TransformedEnv(cls(num_envs, factories, device=device, **options))
+    for transform in policy_transforms(encoder, cameras=cameras, **observation):
+        env.append_transform(transform.to(device))
+    return env
 
 
 def make_policy(actor: TensorDictModuleBase, *, chunk_size: int, replan_interval: int | None = None,

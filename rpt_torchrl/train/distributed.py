@@ -10,6 +10,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from rpt_torchrl.device import resolve_device
+
 
 @dataclasses.dataclass(frozen=True)
 class DistInfo:
@@ -28,16 +30,22 @@ class DistInfo:
         return self.world_size > 1
 
 
-def init_distributed(device: str | torch.device | None = None) -> DistInfo:
+def init_distributed(device: str | torch.device | None = "auto") -> DistInfo:
     """Joins the process group that ``torchrun`` describes in the environment, if any.
 
     Without ``torchrun`` (no ``WORLD_SIZE`` > 1) this returns a single-process :class:`DistInfo`.
-    The backend is nccl when the device is CUDA, gloo otherwise.
+    The backend is nccl when the device is CUDA, gloo otherwise; under ``torchrun`` each
+    process takes the CUDA device of its ``LOCAL_RANK``.
+
+    Args:
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K``
+            (:func:`~rpt_torchrl.device.resolve_device`; ``None`` is ``auto``). Defaults to ``"auto"``.
+
+    Raises:
+        ValueError: a device this machine does not have.
     """
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(device)
+    device = resolve_device(device)
     if world_size <= 1:
         return DistInfo(device=device)
     rank = int(os.environ["RANK"])

@@ -14,11 +14,13 @@ from tensordict import TensorDictBase
 from torchrl.objectives import BCLoss
 
 from rpt_torchrl.data.encoded import check_same_encoder, input_statistics, load_encoded
+from rpt_torchrl.device import resolve_device, to_device
 from rpt_torchrl.keys import ACTION_IS_PAD_KEY, CHUNK_KEY, EPISODE_KEY, LATENT_KEY
 from rpt_torchrl.models import ActionChunkActor, RPTConfig, SensorimotorTransformer, StandardizedSquaredError
 from rpt_torchrl.models.freeze import Trainable
 from rpt_torchrl.peers import PEER_CONFIGS, ACTConfig, DiffusionConfig, build_peer, peer_from_record, peer_record
 from rpt_torchrl.train.checkpoint import load_checkpoint
+from rpt_torchrl.train.distributed import DistInfo
 from rpt_torchrl.train.loop import TrainConfig, fit
 from rpt_torchrl.train.pretrain import load_pretrained
 from rpt_torchrl.train.windows import context_windows, episode_windows, select_episodes, steps_per_epoch
@@ -153,6 +155,7 @@ def finetune(
     resume: bool = False,
     stop_after: int | None = None,
     progress: bool = True,
+    device: str | torch.device = "auto",
 ) -> dict[str, Any]:
     """Fine-tunes a chunk actor by behaviour cloning on demonstrations; returns the summary.
 
@@ -186,7 +189,11 @@ def finetune(
         peer_config: a peer's :class:`~rpt_torchrl.peers.ACTConfig` / :class:`~rpt_torchrl.peers.DiffusionConfig`.
             Defaults to ``None`` (its defaults).
         train_config, resume, stop_after, progress: as in :func:`~rpt_torchrl.train.pretrain`.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`):
+            where the actor trains (batches are drawn on the CPU and moved there); recorded in the
+            summary, not in the run's identity. Defaults to ``"auto"`` (CUDA when there is one).
     """
+    device = resolve_device(device)
     if method not in METHODS:
         raise ValueError(f"method={method!r} is unknown; choose one of {list(METHODS)}.")
     if method != "rpt":
@@ -208,7 +215,7 @@ def finetune(
         config = actor.config
         if n_cams != len(config.cameras):
             raise ValueError(f"the data has {n_cams} cameras, the model {config.cameras}.")
-        loss = bc_loss(actor)
+        loss = bc_loss(actor.to(device))
         context = config.context_length
         identity = {"model_config": config.to_dict(), "train_config": train_config.to_dict(),
                     "data": data_info["paths"], "init": origin["init"], "trainable": str(trainable),
@@ -220,6 +227,7 @@ def finetune(
         actor, loss = build_peer(method, latent_dim=latent_dim, n_cams=n_cams,
                                  chunk_size=chunk_size or RPTConfig().chunk_size, statistics=statistics,
                                  config=peer_config)
+        actor.to(device)
         origin = {"init": SCRATCH}
         context = 1  # a peer reads the current step only
         cameras = (data_info["encoder"] or {}).get("cameras") or list(RPTConfig().cameras[:n_cams])
@@ -227,13 +235,18 @@ def finetune(
                     "data": data_info["paths"], "episodes": episodes}
         extra.update(peer=peer_record(actor), cameras=list(cameras), context_length=context)
     n = train_td.shape[0]
+    loss.to(device)  # its own buffers (the error's scale); its parameters are the actor's, moved above
+    if not {id(p) for p in loss.parameters()} <= {id(p) for p in actor.parameters()}:
+        raise RuntimeError(f"the {method} loss no longer holds the actor's parameters after the move to {device}.")
 
     def sample() -> TensorDictBase:
-        return context_windows(train_td, torch.randint(n, (train_config.batch_size,)), context=context,
-                               chunk=actor.chunk_size)
+        return to_device(context_windows(train_td, torch.randint(n, (train_config.batch_size,)), context=context,
+                                         chunk=actor.chunk_size), device)
 
     val_windows = episode_windows(data_td, val_ids, context=context, chunk=actor.chunk_size) if len(val_ids) else None
-    held_out = loss if method == "rpt" else bc_loss(actor)
+    if val_windows is not None:
+        val_windows = val_windows.to(device)
+    held_out = loss if method == "rpt" else bc_loss(actor).to(device)
 
     def validate() -> dict[str, float]:
         if method == "rpt":
@@ -263,7 +276,7 @@ def finetune(
                "data": data_info, "encoder": data_info["encoder"],
                "demos": {"train": train_ids.tolist(), "val": val_ids.tolist()}},
         validate=validate if val_windows is not None else None, plot=plot, resume=resume,
-        stop_after=stop_after, progress=progress,
+        stop_after=stop_after, progress=progress, dist_info=DistInfo(device=device),
     )
     summary.update(method=method, train_episodes=len(train_ids), val_episodes=len(val_ids), init=origin["init"],
                    trainable=str(trainable), trainable_parameters=sum(p.numel() for _, p in trainable_params))

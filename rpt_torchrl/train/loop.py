@@ -426,6 +426,7 @@ class Trainer:
             "elapsed_s": round(self.elapsed, 1),
             "final_train_loss": history["train"][-1][1] if history["train"] else None,
             "validation": history["val"][-1] if history["val"] else None,
+            "device": str(self.dist_info.device),  # how the run went, not part of its identity
         }
         # Written when the run finishes; a later call on a finished run leaves it (and its time) alone.
         if (self.out is not None and self.dist_info.is_main and summary["finished"]

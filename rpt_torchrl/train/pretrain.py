@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDictBase
 
 from rpt_torchrl.data.encoded import input_statistics, load_encoded
+from rpt_torchrl.device import to_device
 from rpt_torchrl.keys import EPISODE_KEY, LATENT_KEY
 from rpt_torchrl.models import MaskedSensorimotorModel, RPTConfig, SensorimotorTransformer
 from rpt_torchrl.objectives import MaskedPredictionLoss
@@ -101,6 +102,7 @@ def pretrain(
     stop_after: int | None = None,
     progress: bool = True,
     dist_info: DistInfo | None = None,
+    device: str | torch.device = "auto",
 ) -> dict[str, Any]:
     """Pre-trains the masked sensorimotor model on encoded datasets; returns the run summary.
 
@@ -119,11 +121,15 @@ def pretrain(
         resume: continue the run in ``out`` exactly.
         stop_after: stop after this many steps (then resume); for time-boxed jobs and tests.
         progress: show a progress bar.
-        dist_info: process group; ``None`` joins the ``torchrun`` group if there is one.
+        dist_info: process group and device; ``None`` joins the ``torchrun`` group if there is one,
+            on ``device``.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`),
+            used when ``dist_info`` is ``None``; recorded in the summary, not in the run's identity.
+            Defaults to ``"auto"`` (CUDA when there is one).
     """
+    info = dist_info or init_distributed(device)
     model_config = model_config or RPTConfig()
     train_config = train_config or TrainConfig()
-    info = dist_info or init_distributed()
     data_td, data_info = load_encoded(data)
     latent_dim = data_td.get(LATENT_KEY).shape[-1]
     if model_config.latent_dim not in (None, latent_dim):
@@ -162,7 +168,7 @@ def pretrain(
                 "data": data_info["paths"], "world_size": info.world_size}
     summary = fit(
         kind="pretrain", loss_module=loss, named_parameters=named,
-        sample=lambda: buffer.sample().to(info.device),
+        sample=lambda: to_device(buffer.sample(), info.device),
         steps_per_epoch=n_steps, config=train_config, out=out, identity=identity,
         model_state=lambda: net.state_dict(), load_model_state=net.load_state_dict,
         extra={"model_config": model_config.to_dict(), "data": data_info,

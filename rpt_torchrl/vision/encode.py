@@ -18,10 +18,12 @@ import os
 import pathlib
 from typing import Any
 
+import torch
 from tensordict import TensorDict
 
 from rpt_torchrl.atomic import atomic_directory, write_json_atomic
 from rpt_torchrl.data.format import META_FILE, read_meta, statistics
+from rpt_torchrl.device import resolve_device, to_device
 from rpt_torchrl.errors import DatasetError
 from rpt_torchrl.identity import same_identity
 from rpt_torchrl.keys import LATENT_KEY, image_key
@@ -48,6 +50,7 @@ def encode_dataset(
     pool: str | None = None,
     keep_images: bool = False,
     progress: bool = True,
+    device: str | torch.device = "auto",
 ) -> dict[str, Any]:
     """Writes ``dst``: the dataset ``src`` with latents of every camera image, returns its meta.
 
@@ -62,6 +65,10 @@ def encode_dataset(
             own (``"mean"`` for ``mvp:``).
         keep_images: keep the camera images next to the latents.
         progress: show a tqdm bar.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`):
+            where the encoder runs, on ``batch_size`` steps at a time (their uint8 frames cross to
+            it, the latents come back). Recorded as ``meta["device"]``, not compared when the
+            same encoding is asked again. Defaults to ``"auto"`` (CUDA when there is one).
 
     Raises:
         DatasetError: ``src`` is not a dataset with images (or is already encoded), or ``dst``
@@ -77,6 +84,7 @@ def encode_dataset(
     """
     from tqdm.auto import tqdm
 
+    device = resolve_device(device)
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive int (steps per encoder call); got {batch_size!r}.")
     src, dst = pathlib.Path(src), pathlib.Path(dst)
@@ -110,14 +118,20 @@ def encode_dataset(
     n = data.shape[0]
     keys = [image_key(c) for c in cameras]
     transform = LatentVisionTransform(encoder, keys, LATENT_KEY, mean=identity["mean"], std=identity["std"],
-                                      del_keys=not keep_images)
+                                      del_keys=not keep_images).to(device)
+
+    def encode(rows: TensorDict) -> TensorDict:
+        if device.type == "cpu":
+            return transform(rows)
+        return transform(to_device(rows, device)).to("cpu")  # the memmap on disk is on the CPU
+
     with atomic_directory(dst) as tmp:
-        template = transform(data[:1].to_tensordict())[0]
+        template = encode(data[:1].to_tensordict())[0]
         out = template.expand(n).memmap_like(tmp / "data-0")
         bar = tqdm(total=n, disable=not progress, desc="encode", unit="step")
         for start in range(0, n, batch_size):
             rows = data[start : start + batch_size].to_tensordict()
-            out[start : start + rows.shape[0]] = transform(rows)
+            out[start : start + rows.shape[0]] = encode(rows)
             bar.update(rows.shape[0])
         bar.close()
         out.memmap_(tmp / "data-0")
@@ -134,6 +148,7 @@ def encode_dataset(
             images_kept=keep_images,
             data_dir="data-0",
             data_version=0,
+            device=str(device),
         )
         if not keep_images:
             meta["image_keys_removed"] = [list(k) for k in keys]

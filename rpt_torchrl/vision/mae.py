@@ -93,7 +93,9 @@ class MAE(nn.Module):
         """Per-image random split of the patches: ``keep [B, K]``, ``mask [B, N]`` (1: hidden), ``restore [B, N]``."""
         n = self.encoder.arch.num_patches
         keep_count = max(1, int(round(n * (1 - self.mask_ratio))))
-        noise = torch.rand(batch, n, device=device, generator=generator)
+        # drawn where the generator lives (a CPU generator can seed masks of images on a GPU)
+        where = generator.device if generator is not None else device
+        noise = torch.rand(batch, n, device=where, generator=generator).to(device)
         shuffle = noise.argsort(dim=1)
         restore = shuffle.argsort(dim=1)
         keep = shuffle[:, :keep_count]
@@ -221,12 +223,13 @@ class MAEConfig:
         """The warm-up length in steps (``warmup_steps``, or 5% of ``steps``)."""
         return self.warmup_steps if self.warmup_steps is not None else max(1, self.steps // 20)
 
-    def train_config(self, *, logger: str = "none"):
+    def train_config(self, *, logger: str = "none", bf16: bool = False):
         """The shared loop's :class:`~rpt_torchrl.train.TrainConfig` for this run: one epoch of
         ``steps``, AdamW with MAE's ``betas=(0.9, 0.95)``, warm-up then cosine, gradients clipped at 1.
 
         Keyword Args:
             logger: the run directory's logger. Defaults to ``"none"``.
+            bf16: bfloat16 autocast. Defaults to ``False``.
 
         Examples:
             >>> MAEConfig(steps=100, warmup_steps=10).train_config().warmup_epochs
@@ -236,7 +239,7 @@ class MAEConfig:
 
         return TrainConfig(epochs=1, batch_size=self.batch_size, lr=self.lr, weight_decay=self.weight_decay,
                            warmup_epochs=self.warmup / self.steps, grad_clip=1.0, val_fraction=0.0, seed=self.seed,
-                           logger=logger, betas=(0.9, 0.95))
+                           logger=logger, betas=(0.9, 0.95), bf16=bf16)
 
     def build_encoder(self) -> ViTEncoder:
         """A freshly initialised encoder of this config's shape (seeded by ``seed``)."""
@@ -348,7 +351,8 @@ def save_loss_curve(losses: Sequence[float], path: str | os.PathLike, *, title: 
     return path
 
 
-def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], seconds: float) -> dict[str, Any]:
+def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], seconds: float,
+            device: torch.device) -> dict[str, Any]:
     return {
         "method": "mae",
         "datasets": frames.sources,
@@ -356,6 +360,7 @@ def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], second
         "steps_done": len(losses),
         "losses": list(losses),
         "seconds": seconds,
+        "device": str(device),
     }
 
 
@@ -396,6 +401,8 @@ def pretrain_mae(
     run_dir: str | os.PathLike | None = None,
     resume: bool = False,
     stop_after: int | None = None,
+    device: str | torch.device = "auto",
+    bf16: bool | None = None,
 ) -> dict[str, Any]:
     """Pre-trains an encoder with MAE on the frames of ``paths``; writes it to ``out``.
 
@@ -417,12 +424,20 @@ def pretrain_mae(
             so that ``resume`` continues exactly. Defaults to ``None``: no checkpoint.
         resume: continue the run in ``run_dir``. Defaults to ``False``.
         stop_after: stop after this many steps of this call (then ``resume``). Defaults to ``None``.
+        device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`):
+            where the MAE trains (frames are drawn on the CPU, moved there as uint8). Like ``threads``,
+            not part of the run's settings; recorded in the encoder file's ``source``. Defaults to ``"auto"``.
+        bf16: bfloat16 autocast (:func:`~rpt_torchrl.device.use_bf16`). Defaults to ``None``: on a
+            CUDA device, not on the CPU.
 
     Returns:
-        A summary: ``out``, ``loss_png``, ``losses``, ``seconds``, ``frames``, ``finished``.
+        A summary: ``out``, ``loss_png``, ``losses``, ``seconds``, ``frames``, ``finished``, ``device``.
     """
+    from rpt_torchrl.device import resolve_device, to_device, use_bf16
+    from rpt_torchrl.train.distributed import DistInfo
     from rpt_torchrl.train.loop import Trainer, Update
 
+    device = resolve_device(device)
     config = config or MAEConfig()
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     if resume and run_dir is None:
@@ -434,12 +449,14 @@ def pretrain_mae(
     frames = FrameSampler(paths, generator=generator)
     encoder = config.build_encoder()
     model = MAE(encoder, decoder_dim=config.decoder_dim, decoder_depth=config.decoder_depth,
-                decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio, norm_pix_loss=config.norm_pix_loss)
+                decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio,
+                norm_pix_loss=config.norm_pix_loss).to(device)
     logger.info("MAE: %s on %d frames from %s, %d steps of %d", encoder.extra_repr(), len(frames),
                 [str(p) for p in paths], config.steps, config.batch_size)
 
     def sample() -> TensorDict:
-        images = _resize(normalize_frames(frames.sample(config.batch_size)), config.image_size)
+        # uint8 frames cross to the device (a quarter of the float bytes), then are normalized there
+        images = _resize(normalize_frames(to_device(frames.sample(config.batch_size), device)), config.image_size)
         return TensorDict({"pixels": images}, [config.batch_size])
 
     def losses() -> list[float]:
@@ -449,35 +466,35 @@ def pretrain_mae(
         if callback is not None:
             callback(done - 1, trainer.history["train"][-1][1])
         if config.save_every and done % config.save_every == 0 and done < config.steps:
-            save_encoder(out, encoder, source=_source(frames, config, losses(), trainer.elapsed))
+            save_encoder(out, encoder, source=_source(frames, config, losses(), trainer.elapsed, device))
             logger.info("MAE: step %d, loss %.4f; wrote %s", done, trainer.history["train"][-1][1], out)
 
     def load_state(state: dict[str, Any]) -> None:
         model.load_state_dict(state["model"])
         generator.set_state(state["generator"])  # frames and masks continue where they stopped
 
-    # threads and save_every change how the run goes, not what it computes.
+    # threads and save_every (like device and bf16, arguments) change how the run goes, not what it computes.
     settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("threads", "save_every")}
     trainer = Trainer(
         kind="mae", loss_module=MAELoss(model, generator=generator), sample=sample, steps_per_epoch=config.steps,
-        config=config.train_config(logger="none" if run_dir is None else "csv"),
+        config=config.train_config(logger="none" if run_dir is None else "csv", bf16=use_bf16(device, bf16)),
         updates=[Update(model.named_parameters())], out=run_dir,
         identity={"mae_config": settings, "data": [str(pathlib.Path(p).resolve()) for p in paths]},
         model_state=lambda: {"model": model.state_dict(), "generator": generator.get_state()},
         load_model_state=load_state, extra={"encoder_file": str(out)}, on_step=on_step,
-        checkpoint_every=config.save_every, progress=progress,
+        checkpoint_every=config.save_every, progress=progress, dist_info=DistInfo(device=device),
     )
     trainer.restore(resume)
     summary = trainer.run(stop_after=stop_after)
     seconds = trainer.elapsed
     curve = losses()
     save_encoder(out, encoder.eval(), mean=IMAGENET_MEAN, std=IMAGENET_STD,
-                 source=_source(frames, config, curve, seconds))
+                 source=_source(frames, config, curve, seconds, device))
     png = save_loss_curve(curve, out.with_suffix(".loss.png"),
                           title=f"MAE {config.arch} depth {encoder.arch.depth}, {config.image_size}px/{config.patch_size}, batch {config.batch_size}")
     logger.info("MAE: loss %.4f -> %.4f in %.0f s; wrote %s and %s", curve[0], curve[-1], seconds, out, png)
     return {"out": out, "loss_png": png, "losses": curve, "seconds": seconds, "frames": len(frames),
-            "finished": summary["finished"]}
+            "finished": summary["finished"], "device": str(device)}
 
 
 __all__ = ["MAE", "MAEConfig", "MAELoss", "FrameSampler", "normalize_frames", "pretrain_mae", "save_loss_curve"]
