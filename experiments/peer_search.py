@@ -1,7 +1,7 @@
 """Issue 18: a short, recorded hyper-parameter search for the peer arms, on held-out BC loss.
 
 TorchRL's ACT and diffusion policy each get the same search budget: their defaults, then one
-factor at a time (learning rate, the method's own regulariser, width/depth, dropout), each
+factor at a time (learning rate, ACT's KL weight, width/depth), each
 fine-tuned on the same demonstrations, epochs and seed as the RPT arm of the ``--base`` run and
 scored by the held-out BC loss every arm reports (standardized squared error of the chunk it
 executes, on the held-out demonstrations). The lowest loss is the peer's chosen setting; with
@@ -33,18 +33,14 @@ SEARCH: dict[str, list[tuple[str, list[str], float | None]]] = {
         ("lr 1e-4", [], 1e-4),
         ("lr 1e-3", [], 1e-3),
         ("kl_weight 1", ["kl_weight=1"], None),
-        ("kl_weight 100", ["kl_weight=100"], None),
         ("wider, deeper", ["hidden_dim=256", "num_encoder_layers=4", "num_decoder_layers=4"], None),
-        ("dropout 0", ["dropout=0"], None),
     ],
     "diffusion": [
         ("defaults", [], None),
         ("lr 1e-4", [], 1e-4),
         ("lr 1e-3", [], 1e-3),
-        ("50 DDPM steps", ["num_steps=50", "beta_start=0.002", "beta_end=0.4"], None),
         ("wider", ["hidden_dim=512"], None),
         ("deeper", ["num_blocks=6"], None),
-        ("dropout 0.1", ["dropout=0.1"], None),
     ],
 }
 
