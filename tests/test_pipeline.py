@@ -91,7 +91,7 @@ def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
     # a peer arm and a second training seed: points pooled over seeds, the first seed's rpt point reused
     more = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "rpt", "act",
                        "--seeds", "0", "1")
-    started = [line for line in more["stdout"].splitlines() if line.startswith("[") and "finetune" in line]
+    started = [line for line in more["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl finetune" in line]
     assert len(started) == 3 and not any("rpt_2/" in line for line in started)
     table = json.loads((ran["results"] / "pick" / "table.json").read_text())
     assert [(r["arm"], r["seeds"], r["episodes"]) for r in table["rows"]] == [("rpt", 2, 4), ("act", 2, 4)]
