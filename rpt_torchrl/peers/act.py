@@ -29,6 +29,9 @@ from rpt_torchrl.peers.inputs import PeerChunkActor, PeerChunkLoss, PeerInputs, 
 class ACTConfig:
     """ACT's hyper-parameters; the defaults fit a 2-core CPU (~1M weights on 3 × 192-dim latents).
 
+    The defaults held up against lr 1e-4 / 1e-3, ``kl_weight=1`` and a 256-wide, 4 + 4-layer
+    model on held-out BC loss (``experiments/peer_search.py``, ``results/peer_search/pick/``).
+
     The paper's values (ACT, Zhao et al. 2023, appendix): ``hidden_dim=512``, ``nheads=8``,
     ``num_encoder_layers=4``, ``num_decoder_layers=7``, ``dim_feedforward=3200``,
     ``latent_dim=32``, ``kl_weight=10``, ``dropout=0.1`` (chunk 100, lr 1e-5, batch 8).

@@ -33,7 +33,7 @@ MAX_TERMINAL_ALPHA_BAR = 0.01
 
 @dataclasses.dataclass
 class DiffusionConfig:
-    """The diffusion policy's hyper-parameters; the defaults fit a 2-core CPU (~1M weights on 3 × 192-dim latents).
+    """The diffusion policy's hyper-parameters; the defaults fit a 2-core CPU (~4M weights on 3 × 384-dim latents).
 
     The paper's (Diffusion Policy, Chi et al. 2023, CNN variant): a 1-D temporal-convolution
     U-Net with channels ``(256, 512, 1024)``, FiLM conditioning, a 128-dim step embedding and
@@ -50,7 +50,9 @@ class DiffusionConfig:
         num_steps: DDPM steps, for training and for the reverse chain. Defaults to ``100``.
         beta_start: first β of the linear schedule. Defaults to ``1e-3``.
         beta_end: last β. Defaults to ``0.2``.
-        hidden_dim: width of the score network. Defaults to ``256``.
+        hidden_dim: width of the score network. Defaults to ``512``, the held-out BC loss's choice
+            among 256 / 512 wide, 3 / 6 blocks and lr 1e-4 / 4e-4 / 1e-3
+            (``experiments/peer_search.py``, ``results/peer_search/pick/``).
         num_blocks: residual FiLM blocks. Defaults to ``3``.
         time_embed_dim: size of the sinusoidal step embedding (even). Defaults to ``64``.
         dropout: dropout inside each block. Defaults to ``0.0``.
@@ -71,7 +73,7 @@ class DiffusionConfig:
     num_steps: int = 100
     beta_start: float = 1e-3
     beta_end: float = 0.2
-    hidden_dim: int = 256
+    hidden_dim: int = 512
     num_blocks: int = 3
     time_embed_dim: int = 64
     dropout: float = 0.0
