@@ -24,9 +24,10 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from rpt_torchrl.atomic import atomic_directory, write_json_atomic
+from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.data.episodes import EpisodeSeeder
 from rpt_torchrl.data.format import FORMAT_VERSION, META_FILE, read_meta, statistics
+from rpt_torchrl.data.shards import consolidate, next_shard, prepare_out, read_shards, write_shard
 from rpt_torchrl.errors import DatasetError
 from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, ScriptedExpert
 from rpt_torchrl.identity import check_identity
@@ -153,59 +154,10 @@ class CollectionInterrupted(KeyboardInterrupt):
         self.kept, self.wanted, self.out = kept, wanted, out
 
 
-def _shard_number(shard: pathlib.Path) -> int:
-    return int(shard.name.split("-", 1)[1])
-
-
-def _read_partial(partial: pathlib.Path, known: set[int]) -> tuple[list[dict], list[pathlib.Path]]:
-    """Attempt records and data folders of the shards a previous run finished, in write order.
-
-    Shards whose episodes ``known`` already holds (``meta.json`` was written, then the run
-    was killed before ``partial/`` was removed) are dropped rather than stored twice.
-    """
-    attempts, shards = [], []
-    if not partial.exists():
-        return attempts, shards
-    for shard in sorted(partial.glob("shard-*"), key=lambda p: (len(p.name), p.name)):
-        if shard.name.endswith(".tmp"):
-            shutil.rmtree(shard)  # left by a run of an older version killed while writing it
-            continue
-        records = json.loads((shard / "attempts.json").read_text())
-        if any(r["episode"] in known for r in records):
-            shutil.rmtree(shard)
-            continue
-        attempts.extend(records)
-        if (shard / "data" / "meta.json").exists():
-            shards.append(shard / "data")
-    return attempts, shards
-
-
-def _next_shard(partial: pathlib.Path) -> int:
-    return 1 + max((_shard_number(p) for p in partial.glob("shard-*") if not p.name.endswith(".tmp")), default=-1)
-
-
-def _write_shard(partial: pathlib.Path, index: int, episode: TensorDictBase | None, record: dict) -> None:
-    """One attempt, whole or not at all: ``attempts.json`` and, if stored, its steps as a memmap."""
-    with atomic_directory(partial / f"shard-{index:06d}", replace=True) as tmp:
-        if episode is not None:
-            episode.memmap(tmp / "data")
-        (tmp / "attempts.json").write_text(json.dumps([record]))
-
-
 def _check_same(config: CollectConfig, recorded: dict, where: pathlib.Path) -> None:
     mine = config.identity()
     check_identity(recorded, mine, where=where, fields=mine, error=DatasetError,
                    fix="use another --out directory, or the settings it was collected with")
-
-
-def _prepare_out(out: pathlib.Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise DatasetError(f"--out {out} is an existing file, not a dataset directory: "
-                           "pass a directory (a new one, or one `rpt-torchrl collect` wrote).")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:  # e.g. a parent is a file
-        raise DatasetError(f"--out {out} cannot be created ({err.strerror}): pass a directory path.") from err
 
 
 def _shutdown(collector, bar: _Progress) -> None:
@@ -246,14 +198,14 @@ def collect(config: CollectConfig, out: str | os.PathLike, *, command: str | Non
         (1, 0)
     """
     out = pathlib.Path(out)
-    _prepare_out(out)
+    prepare_out(out, command="collect")
     partial = out / "partial"
     try:
         return _collect(config, out, partial, command=command, progress=progress)
     except KeyboardInterrupt:
         meta = read_meta(out) if (out / META_FILE).exists() else None
         prior = [a for a in meta["attempts"] if a["stored"]] if meta else []
-        shard_attempts, _ = _read_partial(partial, {a["episode"] for a in prior})
+        shard_attempts, _ = read_shards(partial, {a["episode"] for a in prior})
         kept = len(prior) + sum(a["stored"] for a in shard_attempts)
         raise CollectionInterrupted(kept=kept, wanted=config.episodes, out=out) from None
 
@@ -272,7 +224,7 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
 
     prior_attempts = list(old_meta["attempts"]) if old_meta else []
     known = {a["episode"] for a in prior_attempts}
-    shard_attempts, shard_dirs = _read_partial(partial, known)
+    shard_attempts, shard_dirs = read_shards(partial, known)
     attempts = prior_attempts + shard_attempts
     stored = sum(a["stored"] for a in attempts)
     next_id = max((a["episode"] for a in attempts), default=-1) + 1
@@ -286,7 +238,7 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
         frames = 64 * w
         bar = _Progress(config.episodes, stored, progress)
         collector = None
-        shard_index = _next_shard(partial)
+        shard_index = next_shard(partial)
         pending: dict[int, list[TensorDictBase]] = {}
         try:
             if w == 1:
@@ -306,7 +258,7 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
                     success = bool(steps["next", "success"].any())
                     keep = (success or config.keep_failures) and stored < config.episodes
                     record = {"episode": episode, "success": success, "length": steps.shape[0], "stored": keep}
-                    _write_shard(partial, shard_index, steps if keep else None, record)
+                    write_shard(partial, shard_index, steps if keep else None, record)
                     shard_index += 1
                     stored += int(keep)
                     bar.update(int(keep), steps.shape[0], success)
@@ -317,7 +269,7 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
                 _shutdown(collector, bar)
             else:
                 bar.close()
-        shard_attempts, shard_dirs = _read_partial(partial, known)
+        shard_attempts, shard_dirs = read_shards(partial, known)
         attempts = prior_attempts + shard_attempts
     elif not shard_dirs and old_meta is not None:
         logger.info("%s already holds %d episodes; nothing to collect.", out, stored)
@@ -346,49 +298,16 @@ def _episode_runs(batch: TensorDictBase):
 
 
 def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
-    """One memmap of all stored episodes in id order, then ``meta.json``, then cleanup.
-
-    Shards are opened one at a time: a long collection has thousands, of ~20 memory maps each,
-    more than a process may hold at once.
-    """
-    old = TensorDict.load_memmap(out / old_meta["data_dir"]) if old_meta is not None else None
-    sources = ([None] if old is not None else []) + list(shard_dirs)  # None: the previous consolidation
-    if not sources:
+    """One memmap of all stored episodes in id order (:func:`~rpt_torchrl.data.shards.consolidate`),
+    then ``meta.json``, then cleanup."""
+    if old_meta is None and not shard_dirs:
         raise DatasetError(
             f"no episode of {config.task} succeeded in {len(attempts)} attempts; nothing to store "
             "(use --keep-failures to keep failed episodes)."
         )
-
-    def load(source):
-        return old if source is None else TensorDict.load_memmap(source)
-
-    pieces = []  # (episode id, source, row slice), sorted by id below
-    for source in sources:
-        values, counts = torch.unique_consecutive(load(source)[EPISODE_KEY], return_counts=True)
-        start = 0
-        for value, count in zip(values.tolist(), counts.tolist()):
-            pieces.append((value, source, slice(start, start + count)))
-            start += count
-    pieces.sort(key=lambda p: p[0])
-    total = sum(p[2].stop - p[2].start for p in pieces)
     version = (old_meta["data_version"] + 1) if old_meta else 0
-    data_dir = out / f"data-{version}"
-    template = load(sources[0])[0].to_tensordict()
-    lengths = []
-    # replace=True: a data-<version> left by a run killed between its rename and meta.json is redone.
-    with atomic_directory(data_dir, replace=True) as tmp:
-        data = template.expand(total).memmap_like(tmp)
-        row = 0
-        current, opened = object(), None
-        for _, source, rows in pieces:
-            if source is not current:
-                current, opened = source, load(source)
-            n = rows.stop - rows.start
-            data[row : row + n] = opened[rows]
-            row += n
-            lengths.append(n)
-        data.memmap_(tmp)
-        del data, opened
+    previous = out / old_meta["data_dir"] if old_meta is not None else None
+    data_dir, lengths = consolidate(out, list(shard_dirs), previous=previous, version=version)
     data = TensorDict.load_memmap(data_dir)
 
     stored = sorted((a for a in attempts if a["stored"]), key=lambda a: a["episode"])
@@ -400,7 +319,7 @@ def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
         "image_size": config.image_size if config.from_pixels else None,
         "control_hz": CONTROL_HZ,
         "num_episodes": len(stored),
-        "num_steps": total,
+        "num_steps": sum(lengths),
         "min_episode_length": min(lengths),
         "max_episode_length": max(lengths),
         "success_rate": sum(a["success"] for a in attempts) / len(attempts),
