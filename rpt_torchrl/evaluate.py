@@ -24,13 +24,16 @@ EVAL_SEED = 1_000_000
 def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_episodes: int = 0,
                  cameras=CAMERAS, progress: bool = False) -> tuple[list[dict[str, Any]], dict[int, list]]:
     """Steps a batched env (from :func:`~rpt_torchrl.policy.batched_policy_env`) until episodes
-    ``0 … episodes-1`` are done; returns one record per episode and the frames of the first
-    ``video_episodes`` (``{id: [step frames {camera: HxWx3}]}``)."""
+    ``0 … episodes-1`` are done; returns one record per episode and the frames of up to
+    ``video_episodes`` episodes (``{id: [step frames {camera: HxWx3}]}``): the first successful
+    ones, topped up with the first failures when fewer succeed (a video shows the policy working
+    where it does, and how it fails where it never does)."""
     from tqdm.auto import tqdm
 
     # Not torchrl's Collector (nor Evaluator, built on it): on ParallelEnv its carrier drops the policy's state.
     results: dict[int, dict[str, Any]] = {}
-    frames: dict[int, list] = {}
+    recording: dict[int, list] = {}  # frames of the episodes in flight
+    kept: dict[bool, dict[int, list]] = {True: {}, False: {}}  # finished episodes' frames, by success
     running: dict[int, dict[str, Any]] = {}
     bar = tqdm(total=episodes, desc="evaluate", unit="ep", disable=not progress)
     td = env.reset()
@@ -47,11 +50,14 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_epis
                 rec = running.setdefault(ep, {"episode": ep, "success": False, "steps": 0})
                 rec["success"] |= bool(success[i])
                 rec["steps"] += 1
-                if ep < video_episodes:
-                    frames.setdefault(ep, []).append(
+                if video_episodes and len(kept[True]) < video_episodes:
+                    recording.setdefault(ep, []).append(
                         {c: td.get(("next", *image_key(c)))[i].cpu().numpy() for c in cameras})
                 if done[i]:
                     results[ep] = running.pop(ep)
+                    clip, group = recording.pop(ep, None), kept[results[ep]["success"]]
+                    if clip is not None and len(group) < video_episodes:
+                        group[ep] = clip
                     bar.update(1)
             # Carry what the policy keeps between steps (MultiStepActorWrapper's cached chunk and
             # counter): ParallelEnv's next root holds only the env's own entries.
@@ -60,7 +66,9 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_epis
                     root.set(key, td.get(key))
             td = root
     bar.close()
-    return [results[e] for e in sorted(results)], frames
+    chosen = sorted(kept[True])[:video_episodes]
+    chosen += sorted(kept[False])[:video_episodes - len(chosen)]
+    return [results[e] for e in sorted(results)], {ep: kept[results[ep]["success"]][ep] for ep in chosen}
 
 
 def evaluate(
@@ -84,8 +92,9 @@ def evaluate(
 
     Episode ``i`` is seeded ``seed + i``; seeds used by the fine-tuning data are refused, so
     evaluation layouts are unseen. The vision encoder is the one the run's data was encoded
-    with (its file is checked by sha256). Writes ``results.json`` (and GIFs of the first
-    ``video`` episodes) into ``out``.
+    with (its file is checked by sha256). Writes ``results.json`` and ``video`` GIFs into
+    ``out``: ``episode_XXXX_success.gif`` of the first successful episodes, then
+    ``episode_XXXX_failure.gif`` of the first failures when fewer succeed.
 
     Keyword Args:
         task: the task to run.
@@ -95,7 +104,7 @@ def evaluate(
         workers: env workers (``ParallelEnv`` processes; on the CPU each with its own encoder copy).
         replan_interval: actions executed per chunk (default: the chunk size, as in the paper).
         temporal_ensemble: ensemble every step's chunk with this decay instead.
-        video: episodes to record.
+        video: episodes to record, successes first.
         encoder: the encoder file if it moved since encoding (``PATH`` or ``mvp:PATH``).
         parallel: ``ParallelEnv`` workers (``False``: ``SerialEnv``, in this process).
         env_options: further :func:`~rpt_torchrl.envs.make_env` options (``benchmarks/evaluate.py``
@@ -156,9 +165,10 @@ def evaluate(
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     videos = []
-    for ep, steps in sorted(frames.items()):
+    for ep, steps in frames.items():  # successes first
         clip = side_by_side({c: [f[c] for f in steps] for c in cameras})
-        videos.append(str(save_gif(clip, out / f"episode_{ep:04d}.gif")))
+        outcome = "success" if records[ep]["success"] else "failure"
+        videos.append(str(save_gif(clip, out / f"episode_{ep:04d}_{outcome}.gif")))
     result = {
         "task": task, "policy": str(pathlib.Path(policy_run).resolve()), "method": payload.get("method", "rpt"),
         "init": payload["init"],

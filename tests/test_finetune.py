@@ -1,6 +1,7 @@
 """Fine-tuning windows, the BC run, and evaluation end to end."""
 
 import json
+import pathlib
 
 import pytest
 import torch
@@ -120,7 +121,10 @@ def test_collect_encode_finetune_evaluate(tmp_path):
     result = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert result["episodes"] == 3 and 0 <= result["ci95"][0] <= result["success_rate"] <= result["ci95"][1]
     assert [r["seed"] for r in result["per_episode"]] == [1_000_000, 1_000_001, 1_000_002]
-    assert result["encoder"]["sha256"] and (tmp_path / "ev" / "episode_0000.gif").exists()
+    assert result["encoder"]["sha256"]
+    first_success = next((r["episode"] for r in result["per_episode"] if r["success"]), None)
+    gif = f"episode_{first_success:04d}_success.gif" if first_success is not None else "episode_0000_failure.gif"
+    assert [pathlib.Path(v).name for v in result["videos"]] == [gif] and (tmp_path / "ev" / gif).exists()
 
 
 def _encoded_by(path, sha256, spec):
