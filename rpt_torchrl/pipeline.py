@@ -373,8 +373,11 @@ def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: in
               "batch_size": p.batch_size, "seed": seed}
     if method == "rpt":
         settings = {**common, "init": str(init), "mask_past": list(p.mask_past), **_flat("model", p.model)}
-    else:  # a peer: its own architecture (defaults), RPT's chunk and training length
-        settings = {**common, "method": method, "chunk_size": model.chunk_size}
+    else:  # a peer: its own architecture (defaults, recorded: a changed default is a new stage), RPT's chunk
+        from rpt_torchrl.peers import PEER_CONFIGS
+
+        settings = {**common, "method": method, "chunk_size": model.chunk_size,
+                    "peer_config": PEER_CONFIGS[method]().to_dict()}
     timings = {}
     timings[f"finetune {name}"], _ = timed_stage(f"finetune {name}", out / f"finetune_{name}", settings, lambda: finetune(
         out / "encoded" / task, out / f"finetune_{name}", method=method, init=init, episodes=p.demos,
