@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from rpt_torchrl.cli import main
+from rpt_torchrl.peers import PEER_CONFIGS
 
 EXPERIMENTS = pathlib.Path(__file__).parents[1] / "experiments"
 
@@ -32,6 +33,9 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     for peer in ("act", "diffusion"):
         assert json.loads((out / f"eval_{peer}" / "results.json").read_text())["method"] == peer
         assert report["finetune"][peer]["finished"]
+        # the peer's architecture is part of its stage: a changed default is a new stage, not a done one
+        recorded = json.loads((out / f"finetune_{peer}" / "stage.json").read_text())["settings"]["peer_config"]
+        assert recorded == PEER_CONFIGS[peer]().to_dict()
     for r in report["success_rate"].values():
         assert r["episodes"] == 6 and r["ci95"][0] <= r["rate"] <= r["ci95"][1]
     assert report["eval_seeds"][0] >= 1_000_000 and report["demos"] == 5
@@ -44,8 +48,11 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
         assert importance["intact"] == pytest.approx(report["finetune"][name]["validation"]["bc_loss"], rel=1e-4)
         assert set(importance) >= {"camera hand", "camera left", "camera right", "state", "past actions"}
     assert "Held-out BC loss with one input swapped" in (out / "report.md").read_text()
-    for name in ("report.md", "success.png", "pretrain/curves.png", "finetune_rpt/curves.png", "eval_rpt/episode_0000.gif"):
+    for name in ("report.md", "success.png", "pretrain/curves.png", "finetune_rpt/curves.png"):
         assert (out / name).exists(), name
+    result = json.loads((out / "eval_rpt" / "results.json").read_text())
+    assert [pathlib.Path(v).name for v in result["videos"]] == expected_videos(result["per_episode"], 2)
+    assert all(pathlib.Path(v).exists() for v in result["videos"])
     capsys.readouterr()
     # a second run finds every stage done
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet", *ALL_ARMS]) == 0
@@ -57,6 +64,13 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     assert again["total_seconds"] == pytest.approx(report["total_seconds"], rel=0.05)  # earlier times kept
     # the same --out with other settings is refused
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--seed", "1", "--quiet"]) == 2
+
+
+def expected_videos(per_episode, n):
+    """The GIF names evaluation keeps: the first ``n`` successes, topped up with the first failures."""
+    wins = [r["episode"] for r in per_episode if r["success"]][:n]
+    losses = [r["episode"] for r in per_episode if not r["success"]][:n - len(wins)]
+    return [f"episode_{e:04d}_success.gif" for e in wins] + [f"episode_{e:04d}_failure.gif" for e in losses]
 
 
 def _experiment(script: str, base: pathlib.Path, tmp: pathlib.Path, *args: str) -> dict:
