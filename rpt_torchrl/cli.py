@@ -17,10 +17,11 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from rpt_torchrl.errors import CheckpointError, DatasetError, SettingsMismatchError
+from rpt_torchrl.errors import CheckpointError, DatasetError, MissingExtraError, SettingsMismatchError
 
 DESCRIPTION = ("The rpt-torchrl command: one subcommand per stage of RPT (collect, vision pre-training, "
-               "encode, pre-train, fine-tune, evaluate), or the whole pipeline at once. "
+               "encode, pre-train, fine-tune, evaluate), or the whole pipeline at once; import and export "
+               "bring your own robot data (LeRobot datasets) in and out. "
                "`rpt-torchrl COMMAND --help` lists a command's options and their defaults.")
 
 
@@ -151,6 +152,40 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         f"{args.out}: {meta['num_episodes']} episodes, {meta['num_steps']} steps of {meta['task']} "
         f"(expert success {meta['success_rate']:.0%} over {meta['num_attempts']} attempts)"
     )
+    return 0
+
+
+def _command_line() -> str:
+    import shlex
+
+    return "rpt-torchrl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from rpt_torchrl.data.collect import CollectionInterrupted
+    from rpt_torchrl.data.lerobot import LeRobotImportConfig, import_lerobot
+
+    config = LeRobotImportConfig(cameras=args.cameras, state=args.state, action=args.action, fps=args.fps,
+                                 image_size=args.image_size, recipe=args.recipe, max_episodes=args.max_episodes)
+    try:
+        meta = import_lerobot(args.lerobot, args.out, config, command=_command_line(), progress=not args.quiet)
+    except CollectionInterrupted as err:  # Ctrl-C: one line saying what is safe on disk, no traceback
+        print(f"rpt-torchrl import: {err}", file=sys.stderr)
+        return 130
+    origin = meta["origin"]
+    print(f"{args.out}: {meta['num_episodes']} episodes, {meta['num_steps']} steps at {meta['control_hz']:g} Hz "
+          f"from LeRobot {origin['version']} {origin['path']} ({origin['resampling']['source_fps']:g} fps), cameras "
+          f"{','.join(meta['cameras'])} at {meta['image_size']} px")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from rpt_torchrl.data.lerobot import export_lerobot
+
+    info = export_lerobot(args.lerobot, args.out, codec=args.codec, crf=args.crf, task=args.task)
+    cameras = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    print(f"{args.out}: LeRobot {info['codebase_version']}, {info['total_episodes']} episodes, "
+          f"{info['total_frames']} frames at {info['fps']} fps, {len(cameras)} {args.codec} videos")
     return 0
 
 
@@ -344,6 +379,46 @@ def _collect_options(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=_cmd_collect, record_command=True)
 
 
+def _import_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.data.lerobot import RECIPES, LeRobotImportConfig
+
+    d = _field_defaults(LeRobotImportConfig)
+    parser.add_argument("--lerobot", required=True, metavar="DIR",
+                        help="a LeRobot dataset folder (v2.1 or v3.0, holding meta/info.json), already on disk")
+    parser.add_argument("--out", required=True, help="our dataset directory to write (rerun to resume)")
+    parser.add_argument("--cameras", type=_cameras, default=d["cameras"], metavar="FEATURE|NAME=FEATURE,...",
+                        help="camera features, comma-separated; observation.images.hand becomes camera hand "
+                             "(default: the recipe's, else every video or image feature)")
+    parser.add_argument("--state", type=_cameras, default=d["state"], metavar="FEATURE,...",
+                        help="features concatenated into the state (default: the recipe's, else observation.state)")
+    parser.add_argument("--action", type=_cameras, default=d["action"], metavar="FEATURE,...",
+                        help="features concatenated into the action (default: the recipe's, else action)")
+    parser.add_argument("--fps", type=float, default=d["fps"], help="control rate to resample to (Hz)")
+    parser.add_argument("--image-size", type=int, default=d["image_size"], help="square image side in pixels")
+    parser.add_argument("--recipe", default=d["recipe"], choices=list(RECIPES),
+                        help="a named mapping of a published dataset, e.g. berkeley_rpt, the paper's data "
+                             "(default: none, the features as they are)")
+    parser.add_argument("--max-episodes", type=int, default=d["max_episodes"],
+                        help="import only the first N episodes (default: all)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_cmd_import)
+
+
+def _export_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.data.lerobot import export_lerobot
+    from rpt_torchrl.data.lerobot.video import CODECS
+
+    d = _keyword_defaults(export_lerobot)
+    parser.add_argument("--lerobot", required=True, metavar="DATASET",
+                        help="our dataset directory (collected or imported, with images) to write as LeRobot v3.0")
+    parser.add_argument("--out", required=True, help="the LeRobot dataset folder to create")
+    parser.add_argument("--codec", default=d["codec"], choices=list(CODECS),
+                        help="video codec: h264 plays everywhere, av1 is LeRobot's default")
+    parser.add_argument("--crf", type=int, default=d["crf"], help="video quality factor (lower: closer to the frames)")
+    parser.add_argument("--task", default=d["task"], help="task text of every episode (default: the dataset's task)")
+    parser.set_defaults(func=_cmd_export)
+
+
 def _pipeline_options(parser: argparse.ArgumentParser) -> None:
     from rpt_torchrl.pipeline import ARMS, PRESETS, run_pipeline
 
@@ -505,6 +580,10 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
 SUBCOMMANDS: tuple[tuple[str, str, Callable[[argparse.ArgumentParser], None]], ...] = (
     ("render", "run one scripted episode and save a contact sheet of the cameras", _render_options),
     ("collect", "collect scripted-expert trajectories into a dataset directory", _collect_options),
+    ("import", "import a LeRobot dataset from disk (v2.1 or v3.0; --recipe berkeley_rpt for the paper's data) "
+               "as a dataset directory", _import_options),
+    ("export", "write a dataset directory as a LeRobot v3.0 dataset (parquet, an mp4 per camera, meta)",
+     _export_options),
     ("pipeline", "the whole method: collect, vision, encode, pre-train, fine-tune each arm (--arms), evaluate, "
                  "report", _pipeline_options),
     ("pretrain-vision", "in-domain MAE pre-training of a ViT encoder on dataset frames", _pretrain_vision_options),
@@ -546,7 +625,8 @@ def main(argv: list[str] | None = None) -> int:
     """Runs one ``rpt-torchrl`` command; returns its exit code.
 
     A bad input (a ``ValueError``: ``DatasetError``, ``CheckpointError``,
-    ``SettingsMismatchError``, ...) prints one line and returns 2; any other exception is a bug
+    ``SettingsMismatchError``, ...) or a missing optional extra (``MissingExtraError``) prints one
+    line and returns 2; any other exception is a bug
     and propagates with its traceback. The :data:`HIDDEN_WARNINGS` are not printed while it runs.
     """
     with warnings.catch_warnings():
@@ -555,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         try:
             return args.func(args)
-        except (DatasetError, CheckpointError, SettingsMismatchError, ValueError) as err:
+        except (DatasetError, CheckpointError, SettingsMismatchError, MissingExtraError, ValueError) as err:
             print(f"rpt-torchrl {args.command}: error: {err}", file=sys.stderr)
             return 2
 

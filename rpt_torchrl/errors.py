@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from rpt_torchrl.identity import SettingsMismatchError
 
-__all__ = ["CheckpointError", "DatasetError", "SettingsMismatchError"]
+__all__ = ["CheckpointError", "DatasetError", "MissingExtraError", "SettingsMismatchError"]
 
 
 class CheckpointError(ValueError):
@@ -13,3 +13,7 @@ class CheckpointError(ValueError):
 
 class DatasetError(ValueError):
     """A directory is not a readable rpt_torchrl dataset; the message says why and what to do."""
+
+
+class MissingExtraError(ImportError):
+    """An optional dependency is not installed; the message names the pip command that installs it."""
