@@ -4,7 +4,7 @@ A dataset directory holds::
 
     meta.json          written last, atomically: its presence means the dataset is complete
     data-<k>/          a TensorDict memmap, one row per step, episodes contiguous
-    partial/           only while collecting: finished episodes in atomically renamed shards
+    partial/           only while collecting or importing: finished episodes in atomically renamed shards
 
 Opening anything else fails with :class:`DatasetError`, which says what is wrong.
 """
@@ -44,8 +44,8 @@ def read_meta(path: str | os.PathLike) -> dict[str, Any]:
     meta_path = path / META_FILE
     if not meta_path.exists():
         hint = (
-            " It has a partial/ folder: a collection was interrupted; rerun the same "
-            "`rpt-torchrl collect` command to finish it."
+            " It has a partial/ folder: a collection or an import was interrupted; rerun the same "
+            "`rpt-torchrl collect` or `rpt-torchrl import` command to finish it."
             if (path / "partial").exists()
             else " Collect one with `rpt-torchrl collect --out DIR`."
         )
