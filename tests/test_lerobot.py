@@ -234,15 +234,19 @@ class TestImport:
         meta = import_lerobot(src, tmp_path / "out", LeRobotImportConfig(image_size=32), progress=False)
         _check_import(meta, tmp_path / "out", version="v3.0")
 
-    def test_the_v30_fixture_reads_the_same_in_torchrl(self, tmp_path, monkeypatch):
-        """TorchRL's LeRobotExperienceReplay agrees with the fixture (rows, and where each frame is)."""
-        src = write_v30(tmp_path / "src")
+    @pytest.mark.parametrize("layout", ["v2.1", "v3.0"])
+    def test_the_fixtures_read_the_same_in_torchrl(self, tmp_path, monkeypatch, layout):
+        """TorchRL's LeRobotExperienceReplay agrees with the fixtures (rows, and which file frame each row is)."""
+        src = (write_v21 if layout == "v2.1" else write_v30)(tmp_path / "src")
         data = _torchrl_read(src, tmp_path, monkeypatch)
         expected = np.concatenate([_state(e, n) for e, n in enumerate(LENGTHS)])
         np.testing.assert_allclose(data["observation", "state"].numpy(), expected)
         assert data["episode"].tolist() == [e for e, n in enumerate(LENGTHS) for _ in range(n)]
         ref = data["observation", "image", "hand"]
-        assert ref.frame_index.tolist() == list(range(sum(LENGTHS)))  # episodes back to back in one file
+        if layout == "v3.0":  # episodes back to back in one file
+            assert ref.frame_index.tolist() == list(range(sum(LENGTHS))) and len(ref.sources) == 1
+        else:  # one file per episode
+            assert ref.file_id.tolist() == data["episode"].tolist() and ref.frame_index.tolist() == data["frame"].tolist()
 
     def test_command_line_and_rerun_is_a_no_op(self, tmp_path, capsys):
         src = write_v21(tmp_path / "src")
@@ -335,11 +339,28 @@ class TestBadInputs:
         err = _error(["import", "--lerobot", str(src), "--out", str(tmp_path / "o"), "--quiet"], capsys)
         assert "observation.state is NaN at episode 2, frame 7" in err
         assert not (tmp_path / "o" / "meta.json").exists()
+        # the two good episodes are kept; another setting is refused, naming how to start over
+        err = _error(["import", "--lerobot", str(src), "--out", str(tmp_path / "o"), "--max-episodes", "2"], capsys)
+        assert "num_source_episodes: recorded 3, asked 2" in err and "remove" in err and "to start over" in err
 
     def test_camera_of_the_wrong_size(self, tmp_path, capsys):
         src = write_v21(tmp_path / "src", video_size=(32, 48))
         err = _error(["import", "--lerobot", str(src), "--out", str(tmp_path / "o"), "--quiet"], capsys)
         assert "camera observation.images.hand of episode 0 is 32x48, meta/info.json declares 64x96" in err
+
+    def test_bad_settings_are_refused_by_the_config(self):
+        with pytest.raises(ValueError, match="recipe must be one of"):
+            LeRobotImportConfig(recipe="droid")
+        with pytest.raises(ValueError, match="image_size must be an int >= 8"):
+            LeRobotImportConfig(image_size=4)
+        with pytest.raises(ValueError, match="fps must be a positive number"):
+            LeRobotImportConfig(fps=0)
+
+    def test_a_control_rate_above_the_data_rate(self, tmp_path, capsys):
+        src = write_v21(tmp_path / "src", fps=5)
+        err = _error(["import", "--lerobot", str(src), "--out", str(tmp_path / "o"), "--quiet"], capsys)
+        assert "the data is at 5 fps, below the asked control rate of 10 Hz: pass --fps 5" in err
+        assert not (tmp_path / "o").exists()
 
     def test_without_the_extra_the_error_names_the_pip_command(self, tmp_path, capsys, monkeypatch):
         deps = importlib.import_module("rpt_torchrl.data.lerobot._deps")

@@ -176,10 +176,12 @@ def write_dataset(out: str | os.PathLike, episodes: Sequence[tuple[Any, Callable
         old = read_meta(out)
         check_identity(old.get("origin") or {}, origin, where=out, fields=origin, error=DatasetError, fix=fix)
         logger.info("%s already holds this import; nothing to do.", out)
+        shutil.rmtree(partial, ignore_errors=True)  # left by a run killed between meta.json and its cleanup
         return old
-    if (partial / "config.json").exists():
+    if (partial / "config.json").exists() and read_shards(partial, set())[0]:  # episodes of an unfinished run
         check_identity(json.loads((partial / "config.json").read_text()), origin, where=partial, fields=origin,
-                       error=DatasetError, fix=fix)
+                       error=DatasetError, fix=f"rerun with the settings it was started with, or remove {partial} "
+                                               "to start over")
     partial.mkdir(exist_ok=True)
     write_json_atomic(partial / "config.json", origin)
     records, _ = read_shards(partial, set())

@@ -167,6 +167,7 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, config: LeRob
     source = LeRobotSource(src)
     recipe = RECIPES[config.recipe] if config.recipe else None
     cameras, state_names, action_names = _key_map(source, config, recipe)
+    frame_selection(1, fps=source.fps, control_hz=config.fps)  # a rate above the data's is refused before writing
     episodes = source.episodes[: config.max_episodes]
     image_columns = [f for f in cameras.values() if source.features[f].get("dtype") == "image"]
     numeric = list(dict.fromkeys([*state_names, *action_names]))
@@ -189,7 +190,7 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, config: LeRob
             state, action = state[kept], action[acts]
         images = {}
         for cam, feature in cameras.items():
-            frames_rgb, size = source.frames(episode, feature, kept, columns.get(feature))
+            frames_rgb, size = source.frames(episode, feature, kept, images=columns.get(feature))
             declared = source.declared_size(feature)
             if declared is not None and tuple(size) != declared:
                 raise DatasetError(f"{source.root}: camera {feature} of episode {index} is {size[0]}x{size[1]}, "

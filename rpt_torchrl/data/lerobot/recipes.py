@@ -57,6 +57,12 @@ class Recipe:
     convert: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
     download: str
 
+    def __post_init__(self) -> None:
+        if not self.cameras or not self.state or not self.action:
+            raise ValueError(f"recipe {self.name!r} must name cameras, state and action features.")
+        if self.state_dim < 1 or self.action_dim < 1:
+            raise ValueError(f"recipe {self.name!r}: state_dim and action_dim must be positive.")
+
 
 def _opening(closed: np.ndarray) -> np.ndarray:
     """Our gripper opening (m) from a binary gripper (1 closed, 0 open)."""

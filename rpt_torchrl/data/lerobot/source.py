@@ -145,8 +145,10 @@ class LeRobotSource:
                 schema = self.pq.read_schema(file)
                 columns = [n for n in schema.names if not n.startswith("stats/")]
                 rows.extend(self.pq.read_table(file, columns=columns).to_pylist())
+        needed = ("episode_index", "length") if self.major == 2 else ("episode_index", "length", "data/chunk_index",
+                                                                        "data/file_index")
         for row in rows:
-            for field in ("episode_index", "length"):
+            for field in needed:
                 if field not in row:
                     raise DatasetError(f"{self.root}: an episode record lacks {field!r}; the metadata is damaged.")
         return sorted(rows, key=lambda r: int(r["episode_index"]))
@@ -214,11 +216,18 @@ class LeRobotSource:
             return np.asarray(values, dtype=np.float64).reshape(n, -1)
         return np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.float64).reshape(n, -1)
 
-    def frames(self, episode: dict, name: str, indices: np.ndarray, images: Any = None) -> tuple[list[np.ndarray],
-                                                                                                   tuple[int, int]]:
+    def frames(self, episode: dict, name: str, indices: np.ndarray, *,
+               images: Any = None) -> tuple[list[np.ndarray], tuple[int, int]]:
         """RGB frames ``indices`` of one episode's camera ``name`` and the camera's ``(height, width)``.
 
-        ``images``: the episode's column ``name``, for ``image`` features (read with :meth:`read_columns`).
+        Args:
+            episode: the episode's record (one of :attr:`episodes`).
+            name: the camera feature.
+            indices: frame numbers within the episode.
+
+        Keyword Args:
+            images: the episode's column ``name`` for an ``image`` feature (from :meth:`read_columns`).
+                Defaults to ``None`` (a ``video`` feature, decoded from its mp4).
         """
         index = int(episode["episode_index"])
         what = f"camera {name}, episode {index}"
