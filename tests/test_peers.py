@@ -1,5 +1,6 @@
 """RPT's peers (TorchRL's ACT and diffusion policy on RPT's inputs): contracts, losses, execution."""
 
+import dataclasses
 import functools
 
 import pytest
@@ -23,6 +24,7 @@ from rpt_torchrl.peers import (
     peer_from_record,
     peer_record,
 )
+from rpt_torchrl.peers.diffusion import reverse_chain, sampled_steps
 from rpt_torchrl.policy import SensorimotorContext, make_policy
 from rpt_torchrl.train.windows import context_windows
 
@@ -221,6 +223,83 @@ class TestDiffusionNoise:
             b = seeded(actor, context(), seed=2)[CHUNK_KEY]
         assert torch.equal(a, b)
 
+
+
+class PointOracle(torch.nn.Module):
+    """The exact ε of a data distribution that is one point: ``(x_t - sqrt(ᾱ_t) x*) / sqrt(1 - ᾱ_t)``."""
+
+    def __init__(self, alpha_bar, target, bias=0.0):
+        super().__init__()
+        self.alpha_bar, self.target, self.bias = alpha_bar, target, bias
+
+    def forward(self, x):
+        noisy, t = x[..., : self.target.numel()], x[..., -1].long()
+        a = self.alpha_bar[t].unsqueeze(-1)
+        return (noisy - a.sqrt() * self.target) / (1 - a).sqrt() + self.bias
+
+
+class TestReverseChain:
+    """Our sampler on TorchRL's schedule: DDIM / DDPM steps with the clean estimate clipped."""
+
+    ALPHA_BAR = torch.cumprod(1 - torch.linspace(1e-3, 0.2, 100), 0)
+    TARGET = torch.tensor([0.5, -1.0, 2.0])
+
+    @pytest.mark.parametrize("steps, eta", [(100, 1.0), (100, 0.0), (10, 0.0), (10, 0.5), (1, 0.0)])
+    def test_an_exact_score_recovers_the_point(self, steps, eta):
+        torch.manual_seed(0)
+        x = reverse_chain(PointOracle(self.ALPHA_BAR, self.TARGET), self.ALPHA_BAR, torch.zeros(64, 1),
+                          sample_dim=3, inference_steps=steps, eta=eta, clip_sample=4.0)
+        torch.testing.assert_close(x, self.TARGET.expand(64, 3), atol=1e-4, rtol=0)
+
+    def test_clipping_bounds_a_wrong_score(self):
+        """A score that points 50 units away: unclipped the sample follows it, clipped it stays in bounds."""
+        oracle = PointOracle(self.ALPHA_BAR, torch.full((3,), 50.0))
+        free = reverse_chain(oracle, self.ALPHA_BAR, torch.zeros(8, 1), sample_dim=3, inference_steps=10)
+        clipped = reverse_chain(oracle, self.ALPHA_BAR, torch.zeros(8, 1), sample_dim=3, inference_steps=10,
+                                clip_sample=3.0)
+        assert free.min() > 45 and clipped.abs().max() <= 3.0
+
+    def test_ddpm_step_matches_torchrls_chain_in_the_mean(self):
+        """Every step with eta=1 is DDPM's posterior: same mean as DiffusionActor's chain over many samples."""
+        from torchrl.modules import DiffusionActor
+
+        oracle = PointOracle(self.ALPHA_BAR, self.TARGET, bias=0.3)  # a biased score: the chains' own answer
+        actor = DiffusionActor(action_dim=3, score_network=oracle, num_steps=100, beta_start=1e-3, beta_end=0.2)
+        torch.manual_seed(0)
+        theirs = actor(TensorDict({"observation": torch.zeros(4000, 1)}, [4000]))["action"].mean(0)
+        ours = reverse_chain(oracle, actor.module.alphas_cumprod, torch.zeros(4000, 1), sample_dim=3,
+                             inference_steps=100, eta=1.0).mean(0)
+        torch.testing.assert_close(ours, theirs, atol=0.02, rtol=0)
+
+    def test_steps_visited_run_from_the_last_to_zero(self):
+        assert sampled_steps(100, 10)[0] == 99 and sampled_steps(100, 10)[-1] == 0
+        assert sampled_steps(100, 100) == list(range(99, -1, -1))
+
+    @pytest.mark.parametrize("fields, match", [
+        ({"inference_steps": 0}, "inference_steps"), ({"inference_steps": 101}, "inference_steps"),
+        ({"eta": 1.5}, "eta"), ({"clip_sample": 0.0}, "clip_sample"), ({"sampler": "dpm"}, "sampler")])
+    def test_sampler_fields_are_validated(self, fields, match):
+        with pytest.raises(ValueError, match=match):
+            DiffusionConfig(**fields)
+
+    def test_a_record_from_before_the_sampler_reads_as_torchrls_chain(self):
+        old = {k: v for k, v in DiffusionConfig().to_dict().items()
+               if k not in ("sampler", "inference_steps", "eta", "clip_sample")}
+        assert DiffusionConfig.from_dict(old).sampler == "ddpm"
+
+    @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+    def test_the_actor_runs_the_configured_sampler(self, sampler):
+        actor, _ = peer("diffusion")
+        actor.net.config = dataclasses.replace(actor.net.config, sampler=sampler, inference_steps=5)
+        calls = []
+        score = actor.net.diffusion.module.score_network
+        handle = score.register_forward_hook(lambda *_: calls.append(1))
+        try:
+            with set_interaction_type("deterministic"):
+                actor.eval()(context())
+        finally:
+            handle.remove()
+        assert len(calls) == {"ddpm": actor.net.config.num_steps, "ddim": 5}[sampler]
 
 # -- losses -----------------------------------------------------------------------------------------------
 LOSS_KEY = {"act": "loss_act", "diffusion": "loss_diffusion_bc"}

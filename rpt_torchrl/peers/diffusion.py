@@ -3,8 +3,18 @@
 TorchRL's: :class:`~torchrl.modules.DiffusionActor` (a fixed linear-β DDPM whose reverse chain
 runs at inference) and :class:`~torchrl.objectives.DiffusionBCLoss` (ε-prediction MSE). Ours:
 the config, the score network for a flattened chunk, the input adapter
-(:class:`~rpt_torchrl.peers.inputs.PeerInputs`), the TensorDict actor and the loss wrapper that
-feeds ``DiffusionBCLoss`` the fine-tuning batches with the padded chunk steps excluded.
+(:class:`~rpt_torchrl.peers.inputs.PeerInputs`), the TensorDict actor, the loss wrapper that
+feeds ``DiffusionBCLoss`` the fine-tuning batches with the padded chunk steps excluded, and an
+optional DDIM sampler (:func:`reverse_chain`, ``sampler="ddim"``) on TorchRL's schedule and
+score network, the fewer-step sampler Diffusion Policy evaluates with.
+
+Which chunk is executed: rollouts run under TorchRL's ``DETERMINISTIC`` interaction type
+(``rpt-torchrl evaluate``'s default, and the type TorchRL's losses, so the held-out BC loss, run
+under), where the chain starts from zeros, the prior's mean, and adds no noise: the analogue of
+ACT decoding at ``z = 0``. On pick (100 demos, 1008 steps, ``results/diffusion_sampler/pick/``)
+that chunk scores a held-out BC loss of 0.54 with TorchRL's chain, sampled chunks 1.5 (DDPM,
+clipped) to 5.6 (DDIM): a score network trained this briefly is only good near the data's
+centre.
 
 The DDPM samples one flat vector, so a chunk ``[H, A]`` is diffused as ``H·A`` numbers.
 """
@@ -17,6 +27,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import InteractionType, interaction_type
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import DiffusionActor
@@ -28,6 +39,8 @@ from rpt_torchrl.peers.inputs import PeerChunkActor, PeerChunkLoss, PeerInputs, 
 
 MAX_TERMINAL_ALPHA_BAR = 0.01
 """The most signal ``ᾱ_T`` a schedule may leave at its last step (DDPM's 1000 steps leave 4e-5)."""
+SAMPLERS = ("ddpm", "ddim")
+"""``ddpm``: ``DiffusionActor``'s own chain, every step; ``ddim``: :func:`reverse_chain`."""
 
 
 
@@ -56,6 +69,19 @@ class DiffusionConfig:
         num_blocks: residual FiLM blocks. Defaults to ``3``.
         time_embed_dim: size of the sinusoidal step embedding (even). Defaults to ``64``.
         dropout: dropout inside each block. Defaults to ``0.0``.
+        sampler: ``"ddpm"``, TorchRL's ``DiffusionActor`` chain over every step, or ``"ddim"``,
+            :func:`reverse_chain` over ``inference_steps`` with the clean estimate clipped
+            (``SAMPLERS``). Defaults to ``"ddpm"``: on pick's held-out demonstrations its chunk
+            from the prior mean scores 0.54, DDIM's 0.61 at 100 steps and 0.63 at 10 (10× fewer
+            score-network calls; ``results/diffusion_sampler/pick/``).
+        inference_steps: DDIM's steps, evenly spaced over the ``num_steps`` (``ddim`` only).
+            Defaults to ``10``.
+        eta: DDIM's noise between steps when sampling: ``0`` none, ``1`` DDPM's posterior
+            variance (``ddim`` only). Defaults to ``0.0``.
+        clip_sample: DDIM's bound on the predicted clean chunk, in standardized action units
+            (clamped to ``[-clip_sample, clip_sample]`` at every step, as Diffusion Policy clamps
+            to its ``[-1, 1]`` min-max range; without it 10 steps from zeros diverge);
+            ``None`` does not clip (``ddim`` only). Defaults to ``4.0``.
 
     Examples:
         >>> DiffusionConfig().terminal_alpha_bar < 1e-4
@@ -77,10 +103,23 @@ class DiffusionConfig:
     num_blocks: int = 3
     time_embed_dim: int = 64
     dropout: float = 0.0
+    sampler: str = "ddpm"
+    inference_steps: int = 10
+    eta: float = 0.0
+    clip_sample: float | None = 4.0
 
     def __post_init__(self) -> None:
         check_positive(num_steps=self.num_steps, hidden_dim=self.hidden_dim, num_blocks=self.num_blocks,
-                       time_embed_dim=self.time_embed_dim)
+                       time_embed_dim=self.time_embed_dim, inference_steps=self.inference_steps)
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler={self.sampler!r}: choose one of {list(SAMPLERS)}.")
+        if self.inference_steps > self.num_steps:
+            raise ValueError(f"inference_steps={self.inference_steps} > num_steps={self.num_steps}: the reverse "
+                             f"chain visits a subset of the training steps; set inference_steps <= {self.num_steps}.")
+        if not 0.0 <= self.eta <= 1.0:
+            raise ValueError(f"eta must be in [0, 1] (0: DDIM, 1: DDPM's variance); got {self.eta}.")
+        if self.clip_sample is not None and not self.clip_sample > 0:
+            raise ValueError(f"clip_sample must be > 0 standardized units, or none; got {self.clip_sample}.")
         if not 0.0 < self.beta_start <= self.beta_end < 1.0:
             raise ValueError(f"need 0 < beta_start <= beta_end < 1; got beta_start={self.beta_start}, "
                              f"beta_end={self.beta_end}.")
@@ -106,11 +145,93 @@ class DiffusionConfig:
 
     @classmethod
     def from_dict(cls, fields: dict[str, Any]) -> DiffusionConfig:
-        """The inverse of :meth:`to_dict`; unknown fields are an error that names them."""
+        """The inverse of :meth:`to_dict`; unknown fields are an error that names them.
+
+        A record from before the sampler fields ran TorchRL's chain: the default ``sampler``.
+        """
         unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"unknown DiffusionConfig fields {unknown}.")
         return cls(**fields)
+
+
+def sampled_steps(num_steps: int, inference_steps: int) -> list[int]:
+    """The training steps the reverse chain visits, from ``num_steps - 1`` down to ``0``, evenly spaced.
+
+    Examples:
+        >>> sampled_steps(100, 5)
+        [99, 74, 50, 25, 0]
+        >>> sampled_steps(4, 4)
+        [3, 2, 1, 0]
+    """
+    if inference_steps == 1:
+        return [num_steps - 1]
+    return [round((num_steps - 1) * (1 - i / (inference_steps - 1))) for i in range(inference_steps)]
+
+
+def reverse_chain(score_network: nn.Module, alphas_cumprod: torch.Tensor, observation: torch.Tensor, *,
+                  sample_dim: int, inference_steps: int, eta: float = 0.0, clip_sample: float | None = None,
+                  deterministic: bool = False) -> torch.Tensor:
+    """Samples ``[*B, sample_dim]`` given ``observation`` ``[*B, obs_dim]``: DDIM with a clipped clean estimate.
+
+    At each visited step ``t`` (:func:`sampled_steps`) the ε prediction gives the clean sample
+    ``x0 = (x_t - sqrt(1 - ᾱ_t) ε) / sqrt(ᾱ_t)``; it is clamped to ``±clip_sample``, ε is
+    recomputed from the clamped ``x0``, and the chain moves to the next visited step ``s``:
+    ``x_s = sqrt(ᾱ_s) x0 + sqrt(1 - ᾱ_s - σ²) ε + σ z`` with
+    ``σ = eta · sqrt((1 - ᾱ_s) / (1 - ᾱ_t) · (1 - ᾱ_t / ᾱ_s))`` (Song et al., 2021). With every
+    step and ``eta=1`` this is DDPM's posterior step; the last step returns ``x0``.
+
+    The score network takes ``(x_t ‖ observation ‖ t)`` with the raw step ``t`` as a float, as
+    TorchRL's ``DiffusionActor`` and ``DiffusionBCLoss`` feed it.
+
+    Args:
+        score_network: the ε predictor (``DiffusionActor.module.score_network``).
+        alphas_cumprod: ``ᾱ`` of the training schedule ``[num_steps]``
+            (``DiffusionActor.module.alphas_cumprod``).
+        observation: the conditioning ``[*B, obs_dim]``.
+
+    Keyword Args:
+        sample_dim: size of one sample.
+        inference_steps: steps visited, ``1..num_steps``.
+        eta: noise between steps, in ``[0, 1]``. Defaults to ``0.0``.
+        clip_sample: bound on ``x0``; ``None``: no clipping. Defaults to ``None``.
+        deterministic: start from zeros and add no noise (``DiffusionActor``'s deterministic
+            interaction type: repeatable, not a sample). Defaults to ``False``.
+
+    Random draws (torch's global RNG): one ``randn`` of ``[*B, sample_dim]`` to start, and one
+    per step except the last when ``eta > 0``.
+
+    Examples:
+        >>> class Zero(nn.Module):  # predicts no noise: x0 is the scaled input
+        ...     def forward(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 2)
+        >>> alpha_bar = torch.cumprod(1 - torch.linspace(0.1, 0.9, 10), 0)
+        >>> x = reverse_chain(Zero(), alpha_bar, torch.zeros(3, 1), sample_dim=2, inference_steps=4, clip_sample=1.5)
+        >>> x.shape, bool(x.abs().max() <= 1.5)
+        (torch.Size([3, 2]), True)
+    """
+    batch = observation.shape[:-1]
+    dtype = torch.float32 if observation.dtype in (torch.float16, torch.bfloat16) else observation.dtype
+    alpha_bar = alphas_cumprod.to(device=observation.device, dtype=dtype)
+    steps = sampled_steps(alpha_bar.numel(), inference_steps)
+    make = torch.zeros if deterministic else torch.randn
+    x = make(*batch, sample_dim, device=observation.device, dtype=dtype)
+    for i, t in enumerate(steps):
+        step = torch.full((*batch, 1), float(t), device=observation.device, dtype=observation.dtype)
+        eps = score_network(torch.cat([x.to(observation.dtype), observation, step], -1)).to(dtype)
+        ab_t = alpha_bar[t]
+        x0 = (x - (1 - ab_t).sqrt() * eps) / ab_t.sqrt()
+        if clip_sample is not None:
+            x0 = x0.clamp(-clip_sample, clip_sample)
+            eps = (x - ab_t.sqrt() * x0) / (1 - ab_t).sqrt()
+        if i == len(steps) - 1:
+            return x0.to(observation.dtype)
+        ab_s = alpha_bar[steps[i + 1]]
+        sigma = 0.0 if deterministic else eta * ((1 - ab_s) / (1 - ab_t) * (1 - ab_t / ab_s)).sqrt()
+        x = ab_s.sqrt() * x0 + (1 - ab_s - sigma ** 2).clamp_min(0).sqrt() * eps
+        if not deterministic and eta > 0:
+            x = x + sigma * torch.randn_like(x)
+    raise AssertionError("unreachable: sampled_steps is never empty")
 
 
 def step_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -193,13 +314,13 @@ class DiffusionChunkNet(nn.Module):
 
     ``inputs`` (ours) standardizes and flattens the latents and state; ``diffusion`` is TorchRL's
     :class:`~torchrl.modules.DiffusionActor` over the flat standardized chunk ``H·A`` with a
-    :class:`ChunkScoreNetwork`.
+    :class:`ChunkScoreNetwork`. A forward pass runs its chain (``sampler="ddpm"``) or
+    :func:`reverse_chain` on its schedule and score network (``"ddim"``).
 
-    Noise: a forward pass runs the DDPM reverse chain, which draws from torch's global RNG
-    (one ``randn`` of ``[N, H·A]`` to start and one per step): the same seed
-    (``torch.manual_seed``), inputs and batch give the same chunk; each call otherwise samples
-    a new one. Under :func:`tensordict.nn.set_interaction_type` ``("deterministic")`` the chain
-    starts from zeros and adds no noise (repeatable without seeding, but not a sample).
+    Noise: sampling draws from torch's global RNG: the same seed (``torch.manual_seed``),
+    inputs and batch give the same chunk; each call otherwise samples a new one. Under
+    :func:`tensordict.nn.set_interaction_type` ``("deterministic")`` (evaluation's default) the
+    chain starts from zeros and adds no noise (repeatable without seeding, but not a sample).
 
     Args:
         config: the hyper-parameters. Defaults to ``None`` (:class:`DiffusionConfig`'s).
@@ -238,8 +359,13 @@ class DiffusionChunkNet(nn.Module):
     def forward(self, latent: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """A sampled absolute chunk ``[*B, H, A]`` from windows ``[*B, T, n_cams, D]``, ``[*B, T, S]``."""
         observation = self.inputs(latent, state)
-        batch = observation.shape[:-1]
-        flat = self.diffusion(TensorDict({"observation": observation}, batch)).get("action")
+        c, ddpm = self.config, self.diffusion.module
+        if c.sampler == "ddpm":
+            flat = self.diffusion(TensorDict({"observation": observation}, observation.shape[:-1])).get("action")
+        else:
+            flat = reverse_chain(ddpm.score_network, ddpm.alphas_cumprod, observation, sample_dim=ddpm.action_dim,
+                                 inference_steps=c.inference_steps, eta=c.eta, clip_sample=c.clip_sample,
+                                 deterministic=interaction_type() == InteractionType.DETERMINISTIC)
         return self.inputs.denormalize_actions(flat.unflatten(-1, (self.chunk_size, self.inputs.action_dim)))
 
 
