@@ -318,7 +318,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate(args.policy, task=args.task, episodes=args.episodes, seed=args.seed, out=args.out,
                       workers=args.workers, replan_interval=args.replan_interval,
                       temporal_ensemble=args.temporal_ensemble, video=args.video, encoder=args.encoder,
-                      progress=not args.quiet, device=args.device)
+                      exploration=args.exploration, progress=not args.quiet, device=args.device)
     low, high = result["ci95"]
     print(f"{args.task}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
           f"(95% CI {low:.1%}-{high:.1%}), seeds {result['seeds'][0]}..{result['seeds'][1]}, "
@@ -553,7 +553,7 @@ def _finetune_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _evaluate_options(parser: argparse.ArgumentParser) -> None:
-    from rpt_torchrl.evaluate import evaluate
+    from rpt_torchrl.evaluate import EXPLORATIONS, evaluate
 
     d = _keyword_defaults(evaluate)
     parser.add_argument("--policy", required=True, help="a fine-tuning run directory")
@@ -567,7 +567,11 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--temporal-ensemble", type=float, default=d["temporal_ensemble"], metavar="DECAY",
                         help="query every step and ensemble overlapping chunks (ACT's m, e.g. 0.01; "
                              "default: execute each chunk open loop)")
-    parser.add_argument("--video", type=int, default=d["video"], help="episodes to save as GIFs")
+    parser.add_argument("--video", type=int, default=d["video"], help="episodes to save as GIFs, successes first")
+    parser.add_argument("--exploration", default=d["exploration"], choices=list(EXPLORATIONS),
+                        help="TorchRL interaction type of the rollouts: deterministic (the diffusion policy decodes "
+                             "from the prior mean, as the held-out BC loss scores it) or random (it samples); "
+                             "RPT and ACT are the same either way")
     parser.add_argument("--encoder", default=d["encoder"],
                         help="the encoder file, if it moved since encoding (default: the recorded one)")
     parser.add_argument("--threads", type=int, default=0,

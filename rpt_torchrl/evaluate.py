@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.keys import CAMERAS, EPISODE_KEY, SUCCESS_KEY, image_key
@@ -19,6 +20,8 @@ log = logging.getLogger(__name__)
 
 EVAL_SEED = 1_000_000
 """Default base seed of evaluation episodes: far from collection seeds, so layouts are unseen."""
+EXPLORATIONS = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
+"""The TorchRL interaction types a rollout may run under (``--exploration``)."""
 
 
 def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_episodes: int = 0,
@@ -83,6 +86,7 @@ def evaluate(
     temporal_ensemble: float | None = None,
     video: int = 0,
     encoder: str | None = None,
+    exploration: str = "deterministic",
     parallel: bool = True,
     env_options: dict[str, Any] | None = None,
     progress: bool = True,
@@ -106,6 +110,12 @@ def evaluate(
         temporal_ensemble: ensemble every step's chunk with this decay instead.
         video: episodes to record, successes first.
         encoder: the encoder file if it moved since encoding (``PATH`` or ``mvp:PATH``).
+        exploration: the TorchRL interaction type the rollouts run under (:data:`EXPLORATIONS`):
+            ``"deterministic"``, TorchRL's convention for evaluation and the type its losses (so the
+            held-out BC loss) run under, where the diffusion policy decodes from the prior mean (its
+            chain starts from zeros, as ACT decodes at ``z = 0``); ``"random"``: it samples. RPT and
+            ACT do not sample: the same either way. Recorded in ``results.json``. Defaults to
+            ``"deterministic"``.
         parallel: ``ParallelEnv`` workers (``False``: ``SerialEnv``, in this process).
         env_options: further :func:`~rpt_torchrl.envs.make_env` options (``benchmarks/evaluate.py``
             runs the old rendering and reset path with them); not recorded as a setting, since
@@ -124,6 +134,8 @@ def evaluate(
     from rpt_torchrl.vision import load_encoder
     from rpt_torchrl.viz import save_gif, side_by_side
 
+    if exploration not in EXPLORATIONS:
+        raise ValueError(f"--exploration {exploration!r}: choose one of {list(EXPLORATIONS)}.")
     device = resolve_device(device)
     actor, payload = load_actor(policy_run)
     actor.to(device)
@@ -153,8 +165,9 @@ def evaluate(
                          temporal_ensemble=temporal_ensemble)
     start = time.perf_counter()
     try:
-        records, frames = run_episodes(env, policy, episodes=episodes, video_episodes=video, cameras=cameras,
-                                       progress=progress)
+        with set_exploration_type(EXPLORATIONS[exploration]):
+            records, frames = run_episodes(env, policy, episodes=episodes, video_episodes=video, cameras=cameras,
+                                           progress=progress)
     finally:
         env.close()
     elapsed = time.perf_counter() - start
@@ -175,7 +188,7 @@ def evaluate(
         "trainable": str(payload["trainable"]), "episodes": len(records), "successes": successes,
         "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
         "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,
-        "temporal_ensemble": temporal_ensemble, "encoder": identity, "workers": workers, "device": str(device),
+        "temporal_ensemble": temporal_ensemble, "exploration": exploration, "encoder": identity, "workers": workers, "device": str(device),
         "elapsed_s": round(elapsed, 1), "steps": sum(r["steps"] for r in records),
         "train_demos": len(payload["demos"]["train"]), "per_episode": records, "videos": videos,
     }

@@ -98,7 +98,7 @@ class TestFinetune:
 
 
 @pytest.mark.slow
-def test_collect_encode_finetune_evaluate(tmp_path):
+def test_collect_encode_finetune_evaluate(tmp_path, monkeypatch):
     """The whole chain on a tiny scale, through the CLI: results.json with a Wilson interval, a GIF."""
     from rpt_torchrl.cli import main
     from rpt_torchrl.vision import ViTEncoder, save_encoder
@@ -125,6 +125,17 @@ def test_collect_encode_finetune_evaluate(tmp_path):
     first_success = next((r["episode"] for r in result["per_episode"] if r["success"]), None)
     gif = f"episode_{first_success:04d}_success.gif" if first_success is not None else "episode_0000_failure.gif"
     assert [pathlib.Path(v).name for v in result["videos"]] == [gif] and (tmp_path / "ev" / gif).exists()
+    # The rollouts run under TorchRL's DETERMINISTIC interaction type unless --exploration random.
+    import rpt_torchrl.evaluate as evaluation
+    from tensordict.nn import interaction_type
+
+    seen, run_episodes = [], evaluation.run_episodes
+    monkeypatch.setattr(evaluation, "run_episodes", lambda *a, **k: seen.append(interaction_type()) or run_episodes(*a, **k))
+    for flag in ([], ["--exploration", "random"]):
+        assert main(["evaluate", "--policy", str(tmp_path / "bc"), "--task", "pick", "--episodes", "1", "--workers", "1",
+                     "--out", str(tmp_path / "ev_x"), "--quiet", *flag]) == 0
+        assert json.loads((tmp_path / "ev_x" / "results.json").read_text())["exploration"] == (flag[1:] or ["deterministic"])[0]
+    assert [str(t) for t in seen] == ["deterministic", "random"]
 
 
 def _encoded_by(path, sha256, spec):
