@@ -12,40 +12,50 @@ import pytest  # noqa: E402
 
 
 def write_synthetic_encoded_dataset(path: pathlib.Path, *, episodes: int = 12, length: int = 24,
-                                    latent_dim: int = 16, cameras: int = 3, seed: int = 0) -> pathlib.Path:
+                                    latent_dim: int = 16, cameras: int | tuple = 3, seed: int = 0,
+                                    state_dim: int = 8, robot: str | None = None) -> pathlib.Path:
     """A small dataset in the encoded format whose latents and actions follow from the states.
 
     States are smooth random trajectories, actions lead the states by one step and latents are
     a fixed linear image of the state per camera (plus noise): masked tokens are predictable
-    from the visible ones, so a model that learns beats predicting the mean.
+    from the visible ones, so a model that learns beats predicting the mean. ``cameras`` is a
+    number (unnamed cameras) or the names ``meta.json`` records; ``robot`` is recorded when given
+    (another robot: its own ``state_dim``, the action's too).
     """
     from tensordict import TensorDict
 
     from rpt_torchrl.data.format import FORMAT_VERSION, statistics, write_json_atomic
 
+    names = None if isinstance(cameras, int) else list(cameras)
+    cameras = cameras if names is None else len(names)
     g = torch.Generator().manual_seed(seed)
     t = torch.arange(length + 1, dtype=torch.float32)[None, :, None]
-    phase = torch.rand(episodes, 1, 8, generator=g) * 6.28
-    freq = 0.1 + 0.2 * torch.rand(episodes, 1, 8, generator=g)
-    traj = torch.sin(freq * t + phase)  # [E, L+1, 8]
+    phase = torch.rand(episodes, 1, state_dim, generator=g) * 6.28
+    freq = 0.1 + 0.2 * torch.rand(episodes, 1, state_dim, generator=g)
+    traj = torch.sin(freq * t + phase)  # [E, L+1, state_dim]
     state, action = traj[:, :-1], traj[:, 1:]
-    proj = torch.randn(cameras, 8, latent_dim, generator=g)
+    proj = torch.randn(cameras, state_dim, latent_dim, generator=g)
     latent = torch.einsum("els,csd->elcd", state, proj) + 0.05 * torch.randn(episodes, length, cameras, latent_dim, generator=g)
     n = episodes * length
     data = TensorDict({
-        "observation": {"state": state.reshape(n, 8), "latent": latent.reshape(n, cameras, latent_dim)},
-        "action": action.reshape(n, 8),
+        "observation": {"state": state.reshape(n, state_dim), "latent": latent.reshape(n, cameras, latent_dim)},
+        "action": action.reshape(n, state_dim),
         "episode": torch.arange(episodes).repeat_interleave(length),
-        "next": {"reward": torch.cos(action.reshape(n, 8).mean(-1, keepdim=True))},
+        "next": {"reward": torch.cos(action.reshape(n, state_dim).mean(-1, keepdim=True))},
     }, [n])
     path.mkdir(parents=True, exist_ok=True)
     data.memmap(path / "data-0")
-    write_json_atomic(path / "meta.json", {
+    meta = {
         "format_version": FORMAT_VERSION, "data_dir": "data-0", "task": "synthetic", "num_episodes": episodes,
         "num_steps": n, "min_episode_length": length, "max_episode_length": length,
         "statistics": {"state": statistics(data["observation", "state"]), "action": statistics(data["action"])},
         "encoder": {"name": "synthetic", "embed_dim": latent_dim}, "latent_dim": latent_dim,
-    })
+    }
+    if names is not None:
+        meta["cameras"] = names
+    if robot is not None:
+        meta["robot"] = robot
+    write_json_atomic(path / "meta.json", meta)
     return path
 
 

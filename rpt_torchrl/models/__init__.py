@@ -4,6 +4,13 @@ from rpt_torchrl.models.actor import ActionChunkActor, StandardizedSquaredError,
 from rpt_torchrl.models.features import FEATURES_KEY, SensorimotorFeatures
 
 from rpt_torchrl.models.config import MASKING_STRATEGIES, RPTConfig, parse_overrides
+from rpt_torchrl.models.embodiment import (
+    Embodiment,
+    MultiEmbodimentTransformer,
+    embodiment_config,
+    embodiment_name,
+    transfer_stems,
+)
 from rpt_torchrl.models.masking import MASK_SAMPLERS, causal_mask, modality_mask, timestep_mask, token_mask
 from rpt_torchrl.models.freeze import parse_trainable, set_trainable
 from rpt_torchrl.models.normalization import Standardizer
@@ -22,5 +29,6 @@ __all__ = [
     "MASKING_STRATEGIES", "MASK_SAMPLERS", "MASK_KEY", "PREDICTION_KEY", "TARGET_KEY",
     "RPTConfig", "parse_overrides", "Standardizer", "SensorimotorTokenizer", "Block", "Trunk",
     "SensorimotorTransformer", "MaskedSensorimotorModel",
+    "Embodiment", "MultiEmbodimentTransformer", "embodiment_config", "embodiment_name", "transfer_stems",
     "token_mask", "timestep_mask", "modality_mask", "causal_mask",
 ]

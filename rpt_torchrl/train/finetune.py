@@ -13,16 +13,24 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import BCLoss
 
-from rpt_torchrl.data.encoded import check_same_encoder, input_statistics, load_encoded
+from rpt_torchrl.data.encoded import check_same_encoder, input_statistics, load_embodiments
 from rpt_torchrl.device import resolve_device, to_device
 from rpt_torchrl.keys import ACTION_IS_PAD_KEY, CHUNK_KEY, EPISODE_KEY, LATENT_KEY
-from rpt_torchrl.models import ActionChunkActor, RPTConfig, SensorimotorTransformer, StandardizedSquaredError
+from rpt_torchrl.models import (
+    ActionChunkActor,
+    Embodiment,
+    RPTConfig,
+    SensorimotorTransformer,
+    StandardizedSquaredError,
+    embodiment_config,
+    transfer_stems,
+)
 from rpt_torchrl.models.freeze import Trainable
 from rpt_torchrl.peers import PEER_CONFIGS, ACTConfig, DiffusionConfig, build_peer, peer_from_record, peer_record
 from rpt_torchrl.train.checkpoint import load_checkpoint
 from rpt_torchrl.train.distributed import DistInfo
 from rpt_torchrl.train.loop import TrainConfig, fit
-from rpt_torchrl.train.pretrain import load_pretrained
+from rpt_torchrl.train.pretrain import pretrained_embodiments, pretrained_model, pretrained_views
 from rpt_torchrl.train.windows import context_windows, episode_windows, select_episodes, steps_per_epoch
 
 log = logging.getLogger(__name__)
@@ -54,29 +62,115 @@ def demo_split(data: TensorDictBase, episodes: int | None, val_fraction: float) 
     return train, rest[:n_val]
 
 
+def match_embodiment(pretrained: Sequence[Embodiment], target: Embodiment, *, where: Any) -> Embodiment | None:
+    """The pre-trained robot that ``target`` is, or ``None`` for a robot the pre-training never saw.
+
+    The robot of the same recorded name; where either side records no robot (datasets and
+    checkpoints from before robots were recorded), the first robot with the same state and action
+    sizes and as many cameras.
+
+    Raises:
+        ValueError: the robot of that name was pre-trained with other state or action sizes.
+
+    Examples:
+        >>> franka = Embodiment("franka", ("hand", "left", "right"), 8, 8, robot="franka")
+        >>> aloha = Embodiment("aloha", ("top",), 14, 14, robot="aloha")
+        >>> match_embodiment([franka, aloha], Embodiment("aloha", ("top", "left_wrist"), 14, 14, robot="aloha"),
+        ...                  where="runs/pre").name
+        'aloha'
+        >>> match_embodiment([franka], aloha, where="runs/pre") is None
+        True
+    """
+    for embodiment in pretrained:
+        if embodiment.robot is not None and embodiment.robot == target.robot:
+            if embodiment.sizes() != target.sizes():
+                raise ValueError(f"{where} pre-trained robot {target.robot!r} with state/action sizes "
+                                 f"{embodiment.sizes()}, this data has {target.sizes()}: record another robot name "
+                                 "in the data's meta.json, or fine-tune on data of the pre-trained sizes.")
+            return embodiment
+    for embodiment in pretrained:
+        if (embodiment.robot is None or target.robot is None) and embodiment.sizes() == target.sizes() \
+                and len(embodiment.cameras) == len(target.cameras):
+            return embodiment
+    return None
+
+
+def pretrained_network(payload: Mapping[str, Any], target: Embodiment, *, statistics: dict, trainable: Trainable,
+                       where: Any) -> tuple[SensorimotorTransformer, dict[str, Any]]:
+    """Robot ``target``'s network from a pre-training run, and which of its stems were pre-trained.
+
+    A robot the run has, with the same cameras: its model as saved (statistics included). Anything
+    else (an unseen robot, other cameras): a fresh model for ``target`` with the shared trunk, every
+    camera stem the run has by name and, for a seen robot, its state and action stems and
+    statistics (:func:`~rpt_torchrl.models.transfer_stems`); the rest starts fresh, with the
+    fine-tuning data's ``statistics``.
+
+    Args:
+        payload: the pre-training checkpoint (:func:`~rpt_torchrl.train.load_checkpoint`).
+        target: the fine-tuning data's robot.
+
+    Keyword Args:
+        statistics: the fine-tuning data's input statistics, for fresh stems.
+        trainable: what fine-tuning trains (:func:`~rpt_torchrl.models.set_trainable`).
+        where: the run, for messages.
+
+    Raises:
+        ValueError: a stem would start fresh but ``trainable`` freezes it (it would stay random).
+    """
+    init = where
+    embodiments = pretrained_embodiments(payload)
+    matched = match_embodiment(embodiments, target, where=init)
+    by_position = matched is not None and matched.robot is None  # a run that named no robot: cameras by position
+    if matched is not None and (matched.cameras == target.cameras or by_position):
+        net = pretrained_model(payload, embodiment=matched.name if len(embodiments) > 1 else None, where=init).net
+        loaded = ["trunk", "positions", *[f"camera:{c}" for c in net.config.cameras], "state", "action", "statistics"]
+        return net, {"embodiment": matched.name, "loaded": loaded, "fresh": []}
+    config = target.config(RPTConfig.from_dict(payload["model_config"]))
+    net = SensorimotorTransformer(config)
+    net.set_statistics(statistics)
+    stems = transfer_stems(net, pretrained_views(payload), {e.name: e for e in embodiments},
+                           same_robot=matched.name if matched is not None else None)
+    new = [stem for stem in stems["fresh"] if stem != "statistics"]
+    if new and trainable != "all":
+        robot = target.robot or target.name
+        raise ValueError(f"--trainable {trainable}: {init} has no pre-trained {', '.join(new)} for robot {robot!r} "
+                         f"(cameras {list(target.cameras)}), and a frozen new stem stays random: fine-tune with "
+                         "--trainable all, or pre-train on this robot's data.")
+    if matched is None:
+        log.info("%s never saw robot %r: fresh %s on the pre-trained trunk", init, target.robot, ", ".join(new))
+    return net, {"embodiment": matched.name if matched is not None else None, **stems}
+
+
 def build_actor(init: str | os.PathLike, *, latent_dim: int, statistics: dict, trainable: Trainable,
                 model_config: RPTConfig | None, chunk_size: int | None, encoder: Mapping[str, Any] | None,
-                mask_past: Sequence[str] = ()) -> tuple[ActionChunkActor, dict[str, Any]]:
+                mask_past: Sequence[str] = (), embodiment: Embodiment | None = None,
+                ) -> tuple[ActionChunkActor, dict[str, Any]]:
     """An actor on a pre-trained trunk (``init`` = a pre-training run) or a fresh one (``"scratch"``).
 
     ``encoder`` is the fine-tuning data's ``meta["encoder"]``: a pre-trained trunk whose run
     recorded another encoder (sha256 or pooling) is refused, even at the same latent width.
+    ``embodiment`` is the fine-tuning data's robot (cameras, sizes; default: RPT's Franka, or
+    ``model_config``'s): a pre-trained run gives that robot's stems (:func:`pretrained_network`),
+    recorded in ``origin["stems"]``.
     """
+    if embodiment is None:
+        embodiment = Embodiment.of_config(model_config or RPTConfig())
     if str(init) == SCRATCH:
-        config = (model_config or RPTConfig()).replace(latent_dim=latent_dim)
+        config = embodiment_config(model_config or RPTConfig(), embodiment).replace(latent_dim=latent_dim)
         net = SensorimotorTransformer(config)
         net.set_statistics(statistics)
         origin = {"init": SCRATCH}
     else:
         if model_config is not None:
             raise ValueError("model_config applies to --init scratch only: a pre-trained run brings its own.")
-        recorded = load_checkpoint(init, kind="pretrain").get("data", {}).get("encoder")
-        check_same_encoder(recorded, encoder, where=init)
-        net = load_pretrained(init).net
-        if net.config.latent_dim != latent_dim:
-            raise ValueError(f"the pre-trained model reads {net.config.latent_dim}-dim latents, the fine-tuning data "
+        payload = load_checkpoint(init, kind="pretrain")
+        check_same_encoder(payload.get("data", {}).get("encoder"), encoder, where=init)
+        pretrained_latent = RPTConfig.from_dict(payload["model_config"]).latent_dim
+        if pretrained_latent != latent_dim:
+            raise ValueError(f"the pre-trained model reads {pretrained_latent}-dim latents, the fine-tuning data "
                              f"has {latent_dim}: encode both with the same encoder.")
-        origin = {"init": str(pathlib.Path(init).resolve())}
+        net, stems = pretrained_network(payload, embodiment, statistics=statistics, trainable=trainable, where=init)
+        origin = {"init": str(pathlib.Path(init).resolve()), "stems": stems}
     return ActionChunkActor(net, chunk_size=chunk_size, trainable=trainable, mask_past=mask_past), origin
 
 
@@ -201,7 +295,11 @@ def finetune(
     elif peer_config is not None:
         raise ValueError("peer_config configures --method act|diffusion; RPT's architecture is model_config.")
     train_config = train_config or TrainConfig()
-    data_td, data_info = load_encoded(data)
+    groups = load_embodiments(data)
+    if len(groups) > 1:
+        raise ValueError(f"fine-tuning takes one robot's data; the datasets hold robots "
+                         f"{[g.embodiment.robot for g in groups]}: fine-tune on each robot's data apart.")
+    (embodiment, data_td, data_info), = groups
     train_ids, val_ids = demo_split(data_td, episodes, train_config.val_fraction)
     train_td = select_episodes(data_td, train_ids)
     torch.manual_seed(train_config.seed)
@@ -211,7 +309,7 @@ def finetune(
     if method == "rpt":
         actor, origin = build_actor(init, latent_dim=latent_dim, statistics=statistics, trainable=trainable,
                                     model_config=model_config, chunk_size=chunk_size, mask_past=mask_past,
-                                    encoder=data_info["encoder"])
+                                    encoder=data_info["encoder"], embodiment=embodiment)
         config = actor.config
         if n_cams != len(config.cameras):
             raise ValueError(f"the data has {n_cams} cameras, the model {config.cameras}.")
@@ -222,11 +320,13 @@ def finetune(
                     "episodes": episodes, "chunk_size": actor.chunk_size}
         if actor.mask_past:  # absent when empty: runs from before the option resume unchanged
             identity["mask_past"] = list(actor.mask_past)
-        extra.update(model_config=config.to_dict(), mask_past=list(actor.mask_past))
+        extra.update(model_config=config.to_dict(), mask_past=list(actor.mask_past), embodiment=embodiment.to_dict())
+        if "stems" in origin:  # which stems the pre-training gave, which start fresh
+            extra.update(stems=origin["stems"])
     else:
-        actor, loss = build_peer(method, latent_dim=latent_dim, n_cams=n_cams,
-                                 chunk_size=chunk_size or RPTConfig().chunk_size, statistics=statistics,
-                                 config=peer_config)
+        actor, loss = build_peer(method, latent_dim=latent_dim, n_cams=n_cams, state_dim=embodiment.state_dim,
+                                 action_dim=embodiment.action_dim, chunk_size=chunk_size or RPTConfig().chunk_size,
+                                 statistics=statistics, config=peer_config)
         actor.to(device)
         origin = {"init": SCRATCH}
         context = 1  # a peer reads the current step only
@@ -280,6 +380,8 @@ def finetune(
     )
     summary.update(method=method, train_episodes=len(train_ids), val_episodes=len(val_ids), init=origin["init"],
                    trainable=str(trainable), trainable_parameters=sum(p.numel() for _, p in trainable_params))
+    if "stems" in origin:
+        summary.update(stems=origin["stems"])
     return summary
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -91,6 +92,32 @@ def episode_windows(data: TensorDictBase, ids: torch.Tensor, *, context: int, ch
     """
     episodes = select_episodes(data, ids)
     return context_windows(episodes, torch.arange(episodes.shape[0]), context=context, chunk=chunk)
+
+
+def batch_shares(windows: Sequence[int], batch_size: int) -> list[int]:
+    """Splits ``batch_size`` windows between groups in proportion to their ``windows``, at least one each.
+
+    Largest remainders, so the shares sum to ``batch_size`` exactly (a mixed-robot batch holds
+    every robot in proportion to its data).
+
+    Examples:
+        >>> batch_shares([900, 100], 64), batch_shares([1000, 1], 8)
+        ([58, 6], [7, 1])
+    """
+    if len(windows) > batch_size:
+        raise ValueError(f"batch_size={batch_size} is smaller than the {len(windows)} groups it must hold: "
+                         "use a batch of at least one window per robot.")
+    if any(w < 1 for w in windows):
+        raise ValueError(f"every group needs at least one window; got {list(windows)}.")
+    total = sum(windows)
+    exact = [w * batch_size / total for w in windows]
+    shares = [max(1, int(e)) for e in exact]
+    while sum(shares) > batch_size:  # the minimum of one took windows from the largest
+        shares[max(range(len(shares)), key=lambda i: shares[i] - exact[i] if shares[i] > 1 else -1e9)] -= 1
+    order = sorted(range(len(shares)), key=lambda i: shares[i] - exact[i])
+    for i in order[:batch_size - sum(shares)]:
+        shares[i] += 1
+    return shares
 
 
 def steps_per_epoch(windows: int, batch_size: int) -> int:
