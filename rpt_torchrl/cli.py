@@ -269,6 +269,9 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
         figures = (f"; validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} predicting the mean"
                    if val else "")
         state = "finished" if summary["finished"] else "stopped (resume with --resume)"
+        robots = summary.get("embodiments")
+        if robots:
+            figures += "; robots " + ", ".join(f"{name} ({r['batch_share']} windows a batch)" for name, r in robots.items())
         print(f"{args.out}: pre-training {state} at step {summary['step']}/{summary['total_steps']} in "
               f"{summary['elapsed_s']:.0f} s, train loss {summary['final_train_loss']:.4f}{figures}")
     return 0
@@ -304,7 +307,8 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     print(f"{args.out}: fine-tuning ({arm}, trainable={summary['trainable']}: "
           f"{summary['trainable_parameters']} parameters) on {summary['train_episodes']} demos {state} at step "
           f"{summary['step']}/{summary['total_steps']} in {summary['elapsed_s']:.0f} s, train loss "
-          f"{summary['final_train_loss']:.4f}" + (f", validation BC loss {val['bc_loss']:.4f}" if val else ""))
+          f"{summary['final_train_loss']:.4f}" + (f", validation BC loss {val['bc_loss']:.4f}" if val else "")
+          + _stems_note(summary.get("stems")))
     return 0
 
 
@@ -494,6 +498,14 @@ def _encode_options(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=_cmd_encode)
 
 
+def _stems_note(stems: dict | None) -> str:
+    """What a fine-tuning run did not get from its pre-training: ``""`` when it got every stem."""
+    if not stems or not stems["fresh"]:
+        return ""
+    robot = stems["embodiment"] or "a robot the pre-training never saw"
+    return f"; fresh stems for {robot}: {', '.join(stems['fresh'])} (the trunk is pre-trained)"
+
+
 def _training_options(parser: argparse.ArgumentParser) -> None:
     """The options ``pretrain`` and ``finetune`` share; defaults from :class:`~rpt_torchrl.train.TrainConfig`."""
     from rpt_torchrl.train.loop import LOGGERS, TrainConfig
@@ -523,7 +535,9 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", nargs="+", required=True, help="encoded dataset directories (rpt-torchrl encode)")
+    parser.add_argument("--data", nargs="+", required=True,
+                        help="encoded dataset directories (rpt-torchrl encode), of one robot or several: each robot "
+                             "(meta.json's robot) gets its own state, action and camera stems on one shared trunk")
     _training_options(parser)
     parser.set_defaults(func=_cmd_pretrain)
 

@@ -188,6 +188,18 @@ class TestMixedPretraining:
             finetune(ur5, tmp_path / "probe", init=mixed_run, trainable="head", train_config=tiny_train(epochs=1),
                      progress=False)
 
+    def test_the_cli_says_which_stems_start_fresh(self, mixed_run, tmp_path, capsys):
+        from rpt_torchrl.cli import main
+
+        ur5 = write_synthetic_encoded_dataset(tmp_path / "ur5", episodes=4, length=12, cameras=("top",), state_dim=6,
+                                              robot="ur5", seed=3)
+        args = ["finetune", "--data", str(ur5), "--out", str(tmp_path / "ft"), "--init", str(mixed_run), "--epochs",
+                "1", "--batch-size", "8", "--warmup-epochs", "0", "--logger", "none", "--quiet"]
+        assert main(args) == 0
+        assert "fresh stems for a robot the pre-training never saw: state, action, statistics" in capsys.readouterr().out
+        assert main(args[:-1] + ["--resume", "--trainable", "1", "--out", str(tmp_path / "k1")]) == 2
+        assert "--trainable 1: " in capsys.readouterr().err
+
     def test_a_camera_subset_of_a_known_robot_keeps_its_stems(self, mixed_run):
         payload = load_checkpoint(mixed_run)
         embodiments = {e.name: e for e in pretrained_embodiments(payload)}
