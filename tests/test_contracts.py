@@ -123,6 +123,25 @@ def _loss_case():
                 optional=(("rpt", "mask"),))
 
 
+def _mixed_loss_case():
+    from rpt_torchrl.models import Embodiment, MultiEmbodimentTransformer
+    from rpt_torchrl.objectives import MixedEmbodimentLoss
+
+    def inputs():  # a Franka group and a 14-d, 2-camera robot's, each with its mask
+        g = torch.Generator().manual_seed(4)
+        aloha = TensorDict({"observation": {"latent": torch.randn(2, 4, 2, CFG.latent_dim, generator=g),
+                                            "state": torch.randn(2, 4, 14, generator=g)},
+                            "action": torch.randn(2, 4, 14, generator=g),
+                            "rpt": {"mask": torch.rand(2, 4, 4, generator=g) < 0.5}}, [2, 4])
+        return TensorDict({"franka": _windows(), "aloha": aloha}, [])
+
+    def build():
+        return MixedEmbodimentLoss(MultiEmbodimentTransformer(CFG, [
+            Embodiment("franka", ("hand", "left", "right"), 8, 8), Embodiment("aloha", ("top", "hand"), 14, 14)]))
+
+    return Case(_seeded(build), inputs, optional=(("franka", "rpt", "mask"), ("aloha", "rpt", "mask")))
+
+
 def _ensemble_case():
     from rpt_torchrl.models import ActionChunkActor
     from rpt_torchrl.policy import TemporalEnsembleWrapper
@@ -185,6 +204,7 @@ FACTORIES: dict[str, Callable[[], Case]] = {
     "rpt_torchrl.models.features.SensorimotorFeatures": _features_case,
     "rpt_torchrl.models.sensorimotor.MaskedSensorimotorModel": _model_case,
     "rpt_torchrl.objectives.masked_prediction.MaskedPredictionLoss": _loss_case,
+    "rpt_torchrl.objectives.mixed_embodiment.MixedEmbodimentLoss": _mixed_loss_case,
     "rpt_torchrl.policy.ensemble.TemporalEnsembleWrapper": _ensemble_case,
     "rpt_torchrl.policy.oracle.ExpertChunkOracle": _oracle_case,
     "rpt_torchrl.agents.td3bc.ObservationFeatures": _observation_features_case,

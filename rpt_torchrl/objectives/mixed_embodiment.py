@@ -77,6 +77,10 @@ class MixedEmbodimentLoss(LossModule):
             raise KeyError(f"MixedEmbodimentLoss reads one group per robot, among {list(self.losses)}; the batch has "
                            f"{list(tensordict.keys())}: sample it grouped by robot (pretrain's grouped sampler).")
         groups = read_keys(tensordict, present, owner="MixedEmbodimentLoss", fix="sample every group")
+        for name in present:  # a missing entry is named in full, robot included
+            model = self.losses[name].model
+            read_keys(tensordict, [(name, *_as_tuple(k)) for k in (model.latent_key, model.state_key, model.action_key)],
+                      owner="MixedEmbodimentLoss", fix="sample windows [B, T] of each robot's encoded data")
         total_windows = sum(group.shape[0] for group in groups)
         out, total = {}, None
         for name, group in zip(present, groups):
