@@ -155,6 +155,18 @@ class TestMixedPretraining:
         with pytest.raises(CheckpointError, match=r"robots \['franka_panda', 'aloha'\]"):
             load_pretrained(mixed_run)
 
+    def test_resume_reproduces_the_uninterrupted_run(self, robots, tmp_path):
+        data, full = [robots["franka"], robots["aloha"]], tiny_train(epochs=1)
+        pretrain(data, tmp_path / "a", model_config=TINY, train_config=full, progress=False)
+        first = pretrain(data, tmp_path / "b", model_config=TINY, train_config=full, progress=False, stop_after=4)
+        assert not first["finished"]
+        torch.manual_seed(123)  # the checkpoint restores the random state the grouped sampler draws from
+        pretrain(data, tmp_path / "b", model_config=TINY, train_config=full, progress=False, resume=True)
+        a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
+        assert a["history"] == b["history"]
+        for key in a["model"]:
+            assert torch.equal(a["model"][key], b["model"][key]), key
+
     @pytest.mark.parametrize("robot, dim", [("franka", 8), ("aloha", 14)])
     def test_fine_tuning_each_robot_loads_the_trunk_and_its_stems(self, robots, mixed_run, robot, dim, tmp_path):
         name = {"franka": "franka_panda", "aloha": "aloha"}[robot]

@@ -263,14 +263,19 @@ def finetune(
     One sample per demonstration step (targets at every step, the first ``T-1`` included, with
     the context padded as at execution); an epoch is one pass over the training steps.
 
+    The robot is the data's (:func:`~rpt_torchrl.data.encoded.load_embodiments`: its cameras and
+    state and action sizes read from the data). From a run pre-trained on several robots the actor
+    gets the shared trunk and this robot's stems; a robot or camera the run never saw gets fresh
+    stems on the pre-trained trunk (:func:`pretrained_network`), listed in the summary's ``stems``.
+
     Args:
-        data: encoded demonstration datasets.
+        data: encoded demonstration datasets, of one robot.
         out: the run directory.
 
     Keyword Args:
         method: ``"rpt"``, ``"act"`` or ``"diffusion"`` (:data:`METHODS`). Defaults to ``"rpt"``.
-        init: a pre-training run directory, or ``"scratch"`` (peers: always scratch).
-            Defaults to ``"scratch"``.
+        init: a pre-training run directory (of this robot, of several, or of others), or
+            ``"scratch"`` (peers: always scratch). Defaults to ``"scratch"``.
         trainable: ``"all"``, ``"head"`` or the number of last blocks to train (RPT only).
             Defaults to ``"all"``.
         episodes: use the first ``N`` demonstrations. Defaults to ``None`` (all but the
