@@ -1,4 +1,4 @@
-"""The simulated Franka: MJCF model, composer tasks and ``make_env``.
+"""The simulated Franka (MJCF model, composer tasks), the ALOHA tasks (:mod:`rpt_torchrl.envs.aloha`) and ``make_env``.
 
 Rendering needs a headless GL backend chosen before dm_control loads MuJoCo's GL: importing
 this package does that (EGL, else OSMesa; a ``MUJOCO_GL`` you set wins).
@@ -15,9 +15,11 @@ with warnings.catch_warnings():
     # imported (warnings.simplefilter("always", DeprecationWarning)); keep the user's filters.
     import dm_control.composer  # noqa: E402,F401
 
-from rpt_torchrl.envs.make import make_env  # noqa: E402
+from rpt_torchrl.envs.aloha import ALOHA_TASKS  # noqa: E402
+from rpt_torchrl.envs.make import ROBOTS, Robot, env_tasks, make_env, robot_of  # noqa: E402
 from rpt_torchrl.envs.robot import FRANKA_XML, HOME_QPOS, FrankaArm  # noqa: E402
 from rpt_torchrl.envs.tasks import EPISODE_STEPS, TASKS  # noqa: E402
 from rpt_torchrl.envs.wrapper import ComposerWrapper  # noqa: E402
 
-__all__ = ["make_env", "ComposerWrapper", "FrankaArm", "FRANKA_XML", "HOME_QPOS", "TASKS", "EPISODE_STEPS"]
+__all__ = ["make_env", "ComposerWrapper", "FrankaArm", "FRANKA_XML", "HOME_QPOS", "TASKS", "EPISODE_STEPS", "ALOHA_TASKS",
+           "ROBOTS", "Robot", "env_tasks", "robot_of"]

@@ -1,28 +1,83 @@
-"""``make_env``: one of the four RPT tasks as a TorchRL environment."""
+"""``make_env``: one of the RPT tasks (Franka) or the ALOHA tasks as a TorchRL environment."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import torch
 from torchrl.envs import InitTracker, TransformedEnv
 
-from rpt_torchrl.keys import CAMERAS, PRIVILEGED, STATE_KEY, SUCCESS_KEY, image_key
+from rpt_torchrl.envs import aloha
+from rpt_torchrl.keys import ACTION_DIM, CAMERAS, CONTROL_HZ, PRIVILEGED, STATE_DIM, STATE_KEY, SUCCESS_KEY, image_key
 
 _PRIVILEGED_OBSERVABLES = ("object_pos", "object_quat", "object_size", "tcp_pos", "target", "goal_pos")
 
 
-def _validate(task: str, cameras: Sequence[str], image_size: int, from_pixels: bool, max_steps) -> tuple[str, ...]:
+@dataclasses.dataclass(frozen=True)
+class Robot:
+    """What a dataset records about the robot of a task.
+
+    Attributes:
+        name: ``meta.json``'s ``robot``.
+        cameras: every camera it has, in latent-token order.
+        default_cameras: the cameras ``make_env`` renders when none are named.
+        control_hz: control rate.
+        state_dim: size of ``("observation", "state")``.
+        action_dim: size of ``action``.
+    """
+
+    name: str
+    cameras: tuple[str, ...]
+    default_cameras: tuple[str, ...]
+    control_hz: int
+    state_dim: int
+    action_dim: int
+
+
+ROBOTS = {
+    "franka": Robot("franka_panda (rpt_torchrl/envs/assets/franka.xml)", CAMERAS, CAMERAS, CONTROL_HZ, STATE_DIM,
+                    ACTION_DIM),
+    "aloha": Robot("aloha", aloha.ALOHA_CAMERAS, aloha.DEFAULT_CAMERAS, aloha.CONTROL_HZ, aloha.STATE_DIM,
+                   aloha.ACTION_DIM),
+}
+
+
+def env_tasks() -> list[str]:
+    """Every task :func:`make_env` builds: the Franka tasks (``TASKS``), then the ALOHA tasks."""
     from rpt_torchrl.envs.tasks import TASKS
 
-    if task not in TASKS:
-        raise ValueError(f"task={task!r} is unknown; allowed: {sorted(TASKS)}.")
+    return [*TASKS, *aloha.ALOHA_TASKS]
+
+
+def robot_of(task: str) -> Robot:
+    """The :class:`Robot` of ``task``; an unknown task raises a ``ValueError`` naming the known ones.
+
+    Examples:
+        >>> robot_of("aloha_insertion").control_hz, robot_of("pick").state_dim
+        (50, 8)
+    """
+    from rpt_torchrl.envs.tasks import TASKS
+
+    if task in aloha.ALOHA_TASKS:
+        return ROBOTS["aloha"]
+    if task in TASKS:
+        return ROBOTS["franka"]
+    raise ValueError(f"task={task!r} is unknown; allowed: {sorted(env_tasks())}.")
+
+
+def _validate(task: str, cameras: Sequence[str] | None, image_size: int, from_pixels: bool,
+              max_steps) -> tuple[str, ...]:
+    """The checked camera tuple (``None``: the robot's default cameras); one-line ``ValueError`` otherwise."""
+    robot = robot_of(task)
+    if cameras is None:
+        cameras = robot.default_cameras
     if isinstance(cameras, str):
         cameras = tuple(c for c in cameras.split(",") if c)
     cameras = tuple(cameras)
-    unknown = [c for c in cameras if c not in CAMERAS]
+    unknown = [c for c in cameras if c not in robot.cameras]
     if unknown:
-        raise ValueError(f"cameras={list(cameras)} contains unknown {unknown}; allowed: {list(CAMERAS)}.")
+        raise ValueError(f"cameras={list(cameras)} contains unknown {unknown}; allowed: {list(robot.cameras)}.")
     if len(set(cameras)) != len(cameras):
         raise ValueError(f"cameras={list(cameras)} names a camera twice.")
     if from_pixels and not cameras:
@@ -37,7 +92,7 @@ def _validate(task: str, cameras: Sequence[str], image_size: int, from_pixels: b
 def make_env(
     task: str,
     *,
-    cameras: Sequence[str] = CAMERAS,
+    cameras: Sequence[str] | None = None,
     image_size: int = 128,
     seed: int | None = None,
     from_pixels: bool = True,
@@ -46,7 +101,12 @@ def make_env(
     recompile_every_episode: bool = False,
     **task_kwargs,
 ):
-    """Builds an RPT task (``pick``, ``bin_pick``, ``stack``, ``destack``) as a TorchRL env.
+    """Builds an RPT task (``pick``, ``bin_pick``, ``stack``, ``destack``) or an ALOHA task as a TorchRL env.
+
+    ``aloha_transfer_cube`` and ``aloha_insertion`` are built by
+    :func:`~rpt_torchrl.envs.aloha.env.make_aloha_env` (the same keys; 14-d state and action at
+    50 Hz; its own keyword arguments), which needs gym-aloha (:data:`rpt_torchrl.envs.aloha.INSTALL`).
+    What follows describes the Franka tasks.
 
     Observations follow ``rpt_torchrl.keys``: ``("observation", "image", cam)`` uint8
     ``[H, W, 3]`` per camera, ``("observation", "state")`` float32 ``[8]`` (7 joint positions,
@@ -62,7 +122,7 @@ def make_env(
         task: the task name.
 
     Keyword Args:
-        cameras: cameras to render, a subset of ``("hand", "left", "right")``.
+        cameras: cameras to render, a subset of ``("hand", "left", "right")``; ``None``: all three.
         image_size: side of the square images in pixels.
         seed: seed of the environment's random state (object layout, colours, arm start).
         from_pixels: ``False`` renders nothing (fast expert runs, RL from state).
@@ -83,6 +143,7 @@ def make_env(
 
     Raises:
         ValueError: on an unknown task or camera, or a non-positive image size or limit.
+        MissingExtraError: an ALOHA task without gym-aloha installed.
 
     Examples:
         >>> from rpt_torchrl.envs import make_env
@@ -93,6 +154,9 @@ def make_env(
         >>> td["privileged", "object_pos"].shape
         torch.Size([2, 3])
     """
+    if task in aloha.ALOHA_TASKS:
+        return aloha.make_aloha_env(task, cameras=cameras, image_size=image_size, seed=seed, from_pixels=from_pixels,
+                                    device=device, max_steps=max_steps, **task_kwargs)
     cameras = _validate(task, cameras, image_size, from_pixels, max_steps)
     # The GL backend was chosen when rpt_torchrl.envs was imported, before dm_control.
     from dm_control import composer
