@@ -111,3 +111,19 @@ class ScriptedExpert(TensorDictModuleBase):
         action = torch.from_numpy(actions).reshape(*tensordict.shape, 8)
         tensordict.set(self.action_key, action.to(tensordict.device or "cpu"))
         return tensordict
+
+
+def make_expert(task: str, *, noise: ExpertNoise | None = None, seed: int | None = None) -> TensorDictModuleBase:
+    """The scripted expert of ``task``: :class:`ScriptedExpert` (Franka) or :class:`~rpt_torchrl.expert.AlohaExpert`.
+
+    Examples:
+        >>> type(make_expert("pick")).__name__, type(make_expert("aloha_insertion")).__name__
+        ('ScriptedExpert', 'AlohaExpert')
+    """
+    from rpt_torchrl.envs.aloha import ALOHA_TASKS
+
+    if task in ALOHA_TASKS:
+        from rpt_torchrl.expert.aloha import AlohaExpert
+
+        return AlohaExpert(task, noise=noise, seed=seed)
+    return ScriptedExpert(task, noise=noise, seed=seed)
