@@ -99,18 +99,25 @@ def _task_names() -> list[str]:
     return list(TASKS)
 
 
+def _env_task_names() -> list[str]:
+    """Every task ``make_env`` builds (the Franka tasks, then the ALOHA tasks): collect's and render's choices."""
+    from rpt_torchrl.envs import env_tasks
+
+    return env_tasks()
+
+
 def _cameras(text: str) -> tuple[str, ...]:
     return tuple(c.strip() for c in text.split(",") if c.strip())
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
     from rpt_torchrl.envs import make_env
-    from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, ScriptedExpert
+    from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, make_expert
     from rpt_torchrl.keys import image_key
     from rpt_torchrl.viz import contact_sheet, save_png
 
     env = make_env(args.task, cameras=args.cameras, image_size=args.image_size, seed=args.seed)
-    expert = ScriptedExpert(args.task, noise=DEFAULT_NOISE if args.noise else ExpertNoise(), seed=args.seed)
+    expert = make_expert(args.task, noise=DEFAULT_NOISE if args.noise else ExpertNoise(), seed=args.seed)
     start = time.perf_counter()
     td = env.rollout(env.max_steps, expert)
     elapsed = time.perf_counter() - start
@@ -139,8 +146,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         cameras=args.cameras,
         seed=args.seed,
         keep_failures=args.keep_failures,
-        from_pixels=bool(args.cameras),
-        noise=ExpertNoise() if args.no_noise else DEFAULT_NOISE.scaled(args.noise_scale),
+        from_pixels=args.cameras is None or bool(args.cameras),
+        # Unset, the noise is the task's default (Franka DEFAULT_NOISE, ALOHA none).
+        noise=ExpertNoise() if args.no_noise else None if args.noise_scale is None else DEFAULT_NOISE.scaled(args.noise_scale),
     )
     command = "rpt-torchrl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.record_command else None
     try:
@@ -351,12 +359,12 @@ def _render_options(parser: argparse.ArgumentParser) -> None:
     from rpt_torchrl.viz import contact_sheet
 
     env = _keyword_defaults(make_env)
-    parser.add_argument("--task", required=True, choices=_task_names(), help="the task to run")
+    parser.add_argument("--task", required=True, choices=_env_task_names(), help="the task to run")
     parser.add_argument("--out", required=True, help="PNG file to write")
     parser.add_argument("--seed", type=int, default=0, help="seeds the layout and the expert")
     parser.add_argument("--image-size", type=int, default=env["image_size"], help="camera image side in pixels")
-    parser.add_argument("--cameras", type=_cameras, default=",".join(env["cameras"]),
-                        help="comma-separated camera names")
+    parser.add_argument("--cameras", type=_cameras, default=env["cameras"],
+                        help="comma-separated camera names (default: the robot's, Franka hand,left,right; ALOHA top)")
     parser.add_argument("--columns", type=int, default=_keyword_defaults(contact_sheet)["columns"],
                         help="time steps shown per camera")
     parser.add_argument("--noise", action="store_true", help="use the expert's default diversity noise")
@@ -367,18 +375,20 @@ def _collect_options(parser: argparse.ArgumentParser) -> None:
     from rpt_torchrl.data import CollectConfig
 
     d = _field_defaults(CollectConfig)
-    parser.add_argument("--task", required=True, choices=_task_names(), help="the task the expert demonstrates")
+    parser.add_argument("--task", required=True, choices=_env_task_names(), help="the task the expert demonstrates")
     parser.add_argument("--episodes", type=int, required=True, help="episodes to store")
     parser.add_argument("--out", required=True, help="dataset directory (rerun to resume or append)")
     parser.add_argument("--workers", type=int, default=d["workers"], help="environment processes")
     parser.add_argument("--image-size", type=int, default=d["image_size"], help="camera image side in pixels")
     parser.add_argument("--seed", type=int, default=d["seed"], help="base seed; episode i is seeded SEED + i")
     parser.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
-    parser.add_argument("--cameras", type=_cameras, default=",".join(d["cameras"]),
-                        help="comma-separated; an empty string records state only")
+    parser.add_argument("--cameras", type=_cameras, default=d["cameras"],
+                        help="comma-separated; an empty string records state only (default: the robot's, Franka "
+                             "hand,left,right; ALOHA top)")
     parser.add_argument("--no-noise", action="store_true", help="expert without diversity noise")
-    parser.add_argument("--noise-scale", type=float, default=1.0,
-                        help="multiply the expert's pose noise (5 mm / 5 deg); 4 gives many failed grasps")
+    parser.add_argument("--noise-scale", type=float, default=None,
+                        help="multiply the Franka expert's pose noise (5 mm / 5 deg; default 1); 4 gives many failed "
+                             "grasps. The ALOHA expert, as ACT's, has none")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_collect, record_command=True)
 

@@ -29,9 +29,9 @@ from rpt_torchrl.data.episodes import EpisodeSeeder
 from rpt_torchrl.data.format import FORMAT_VERSION, META_FILE, read_meta, statistics
 from rpt_torchrl.data.shards import consolidate, next_shard, prepare_out, read_shards, write_shard
 from rpt_torchrl.errors import DatasetError
-from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, ScriptedExpert
+from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, make_expert
 from rpt_torchrl.identity import check_identity
-from rpt_torchrl.keys import ACTION_KEY, CAMERAS, CONTROL_HZ, EPISODE_KEY, STATE_KEY
+from rpt_torchrl.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -44,37 +44,48 @@ class CollectConfig:
     """What ``rpt-torchrl collect`` collects.
 
     Attributes:
-        task: ``pick``, ``bin_pick``, ``stack`` or ``destack``.
-        episodes: episodes to store (successful ones, unless ``keep_failures``).
+        task: ``pick``, ``bin_pick``, ``stack``, ``destack``, ``aloha_transfer_cube`` or ``aloha_insertion``.
+        episodes: episodes to store (successful ones, unless ``keep_failures``; for ALOHA, ACT's
+            rule: the ones whose joint-space replay succeeds).
         workers: environment processes (1: in this process).
         image_size: camera image side in pixels.
-        cameras: cameras to record; empty with ``from_pixels=False``.
+        cameras: cameras to record; empty with ``from_pixels=False``; ``None``: the robot's
+            default (Franka ``hand, left, right``; ALOHA ``top``, ACT's).
         seed: base seed; episode ``i`` uses ``seed + i``.
         keep_failures: store failed episodes too (``("next", "success")`` tells them apart).
         from_pixels: record images (``False``: state-only datasets, much faster).
-        noise: the expert's diversity noise.
-        end_after_success: steps an episode continues once solved (then ``terminated``).
+        noise: the expert's diversity noise; ``None``: the task's default (Franka
+            ``DEFAULT_NOISE``; ALOHA none, as ACT's scripted demonstrations).
+        end_after_success: steps an episode continues once solved (then ``terminated``);
+            ``None``: the task's default (Franka 5; ALOHA never: ACT's demonstrations run their 400 steps).
     """
 
     task: str
     episodes: int
     workers: int = 1
     image_size: int = 128
-    cameras: tuple[str, ...] = CAMERAS
+    cameras: tuple[str, ...] | None = None
     seed: int = 0
     keep_failures: bool = False
     from_pixels: bool = True
-    noise: ExpertNoise = dataclasses.field(default_factory=lambda: DEFAULT_NOISE)
-    end_after_success: int = 5
+    noise: ExpertNoise | None = None
+    end_after_success: int | None = None
 
     def __post_init__(self) -> None:
-        from rpt_torchrl.envs.make import _validate
+        from rpt_torchrl.envs.make import _validate, robot_of
 
+        aloha = robot_of(self.task).name == "aloha"
         if isinstance(self.cameras, str):
             self.cameras = tuple(c for c in self.cameras.split(",") if c)
+        if self.cameras is None:
+            self.cameras = robot_of(self.task).default_cameras
         self.cameras = tuple(self.cameras) if self.from_pixels else ()
         _validate(self.task, self.cameras, self.image_size, self.from_pixels, None)
-        for name in ("episodes", "workers", "end_after_success"):
+        if self.noise is None:
+            self.noise = ExpertNoise() if aloha else DEFAULT_NOISE
+        if self.end_after_success is None and not aloha:
+            self.end_after_success = 5
+        for name in ("episodes", "workers") + (() if self.end_after_success is None else ("end_after_success",)):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int; got {value!r}.")
@@ -106,7 +117,7 @@ def collection_env(config: CollectConfig, episode_ids: range):
 
     env = make_env(
         config.task,
-        cameras=config.cameras or CAMERAS,
+        cameras=config.cameras or None,
         image_size=config.image_size,
         from_pixels=config.from_pixels,
         end_after_success=config.end_after_success,
@@ -230,7 +241,7 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
     next_id = max((a["episode"] for a in attempts), default=-1) + 1
 
     if stored < config.episodes:
-        policy = ScriptedExpert(config.task, noise=config.noise, seed=config.seed)
+        policy = make_expert(config.task, noise=config.noise, seed=config.seed)
         w = config.workers
         env_fns = [
             functools.partial(collection_env, config, range(next_id + i, 2**62, w)) for i in range(w)
@@ -310,14 +321,19 @@ def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
     data_dir, lengths = consolidate(out, list(shard_dirs), previous=previous, version=version)
     data = TensorDict.load_memmap(data_dir)
 
+    from rpt_torchrl.envs.make import robot_of
+
+    robot = robot_of(config.task)
     stored = sorted((a for a in attempts if a["stored"]), key=lambda a: a["episode"])
     meta = {
         "format_version": FORMAT_VERSION,
         "task": config.task,
-        "robot": "franka_panda (rpt_torchrl/envs/assets/franka.xml)",
+        "robot": robot.name,
         "cameras": list(config.cameras),
         "image_size": config.image_size if config.from_pixels else None,
-        "control_hz": CONTROL_HZ,
+        "control_hz": robot.control_hz,
+        "state_dim": robot.state_dim,
+        "action_dim": robot.action_dim,
         "num_episodes": len(stored),
         "num_steps": sum(lengths),
         "min_episode_length": min(lengths),
