@@ -177,6 +177,20 @@ def _expert_case():
                 optional=("episode",))
 
 
+@functools.cache
+def _aloha_step() -> TensorDict:
+    """The first step of an ALOHA env (object poses, is_init), for ACT's scripted expert."""
+    from rpt_torchrl.envs import make_env
+
+    return make_env("aloha_transfer_cube", from_pixels=False, seed=0).reset()
+
+
+def _aloha_expert_case():
+    from rpt_torchrl.expert import AlohaExpert
+
+    return Case(lambda: AlohaExpert("aloha_transfer_cube"), lambda: _aloha_step().clone())
+
+
 def _peer_batch() -> TensorDict:
     g = torch.Generator().manual_seed(3)
     pad = torch.zeros(3, 4, dtype=torch.bool)
@@ -209,6 +223,7 @@ FACTORIES: dict[str, Callable[[], Case]] = {
     "rpt_torchrl.policy.oracle.ExpertChunkOracle": _oracle_case,
     "rpt_torchrl.agents.td3bc.ObservationFeatures": _observation_features_case,
     "rpt_torchrl.expert.policy.ScriptedExpert": _expert_case,
+    "rpt_torchrl.expert.aloha.AlohaExpert": _aloha_expert_case,
     "rpt_torchrl.peers.act.ACTChunkActor": _peer_case("act", "actor"),
     "rpt_torchrl.peers.inputs.PeerChunkActor": _peer_case("act", "base actor"),
     "rpt_torchrl.peers.act.ACTChunkLoss": _peer_case("act", "loss"),
