@@ -12,9 +12,10 @@ Which chunk is executed: rollouts run under TorchRL's ``DETERMINISTIC`` interact
 (``rpt-torchrl evaluate``'s default, and the type TorchRL's losses, so the held-out BC loss, run
 under), where the chain starts from zeros, the prior's mean, and adds no noise: the analogue of
 ACT decoding at ``z = 0``. On pick (100 demos, 1008 steps, ``results/diffusion_sampler/pick/``)
-that chunk scores a held-out BC loss of 0.54 with TorchRL's chain, sampled chunks 1.5 (DDPM,
-clipped) to 5.6 (DDIM): a score network trained this briefly is only good near the data's
-centre.
+that chunk scores a held-out BC loss of 0.54 with TorchRL's chain; its sampled chunks score 220
+(nothing pulls the chain back from a wrong turn), ours 1.6 with DDPM's steps and the clean
+estimate clipped at 4, 5.5 with DDIM's: a score network trained this briefly is only good near
+the data's centre.
 
 The DDPM samples one flat vector, so a chunk ``[H, A]`` is diffused as ``H·A`` numbers.
 """
