@@ -49,6 +49,8 @@ def use_sampler(actor, trained, fields: dict) -> None:
     from rpt_torchrl.peers.diffusion import DiffusionChunkNet
 
     actor.net.forward = types.MethodType(DiffusionChunkNet.forward, actor.net)
+    if "inference_steps" in fields:  # a model trained with fewer steps visits all of them
+        fields = {**fields, "inference_steps": min(fields["inference_steps"], trained.num_steps)}
     actor.net.config = dataclasses.replace(trained, **fields)
 
 

@@ -1,6 +1,7 @@
 """The main job: ``rpt-torchrl pipeline --preset tiny`` end to end, and its resumption."""
 
 import json
+import math
 import os
 import pathlib
 import subprocess
@@ -364,3 +365,28 @@ def test_every_task_has_collection_seeds():
     from rpt_torchrl.envs import TASKS
 
     assert set(pipeline.TASK_SEEDS) == set(TASKS)
+
+
+@pytest.mark.slow
+def test_diffusion_sampler_study_on_the_tiny_run(tiny_run, tmp_path):
+    """Every sampler scored on the tiny run's diffusion arm, from the prior mean and sampled."""
+    script = str(EXPERIMENTS / "diffusion_sampler.py")
+    done = subprocess.run([sys.executable, script, "--run", str(tiny_run / "finetune_diffusion"), "--data",
+                           str(tiny_run / "encoded" / "pick"), "--results", str(tmp_path), "--timing-repeats", "1",
+                           "--max-windows", "64"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    table = json.loads((tmp_path / "table.json").read_text())
+    sys.path.insert(0, str(EXPERIMENTS))
+    from diffusion_sampler import SAMPLERS
+
+    assert [r["sampler"] for r in table["rows"]] == [name for name, _ in SAMPLERS]
+    for row in table["rows"]:
+        assert all(math.isfinite(row[k]) and row[k] >= 0 for k in
+                   ("val_bc_loss_zero_start", "val_bc_loss_sampled", "val_bc_loss_mean_of_8", "ms_per_chunk"))
+    clipped = next(r for r in table["rows"] if r["fields"].get("clip_sample") == 2.0)
+    assert clipped["val_bc_loss_sampled"] != clipped["val_bc_loss_zero_start"]  # the two modes differ
+    wrong = subprocess.run([sys.executable, script, "--run", str(tiny_run / "finetune_rpt"), "--data",
+                            str(tiny_run / "encoded" / "pick"), "--results", str(tmp_path / "x")],
+                           capture_output=True, text=True)
+    assert wrong.returncode != 0 and "pass a diffusion run" in wrong.stderr
