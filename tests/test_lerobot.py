@@ -547,3 +547,39 @@ def test_import_encode_pretrain_with_franka_data_and_finetune(tmp_path):
     assert main(["finetune", "--data", str(tmp_path / "imported_enc"), "--init", str(tmp_path / "pre"), "--epochs",
                  "1", "--batch-size", "16", "--val-fraction", "0", "--out", str(tmp_path / "ft"), "--quiet"]) == 0
     assert (tmp_path / "ft" / "checkpoint.pt").exists()
+
+
+def test_the_papers_data_layout_pretrains_beside_our_franka_data(tmp_path, capsys):
+    """berkeley_rpt's layout (one hand camera, another robot name) and our three-camera Franka data in one model."""
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+    from rpt_torchrl.vision import ViTEncoder, save_encoder
+
+    torch.manual_seed(0)
+    encoder = save_encoder(tmp_path / "enc.pt", ViTEncoder(embed_dim=32, depth=1, num_heads=2, image_size=32,
+                                                           patch_size=8), source={"method": "test"})
+    assert main(["collect", "--task", "pick", "--episodes", "2", "--image-size", "32", "--out",
+                 str(tmp_path / "franka"), "--quiet"]) == 0
+
+    def joints(e, n):
+        q = 0.01 * np.arange(n)[:, None] * (1 + np.arange(7)) + e
+        return np.concatenate([q, (np.arange(n) >= 6)[:, None]], 1).astype(np.float32)
+
+    def deltas(e, n):
+        q = joints(e, n + 1)
+        return np.concatenate([q[1:, :7] - q[:-1, :7], (np.arange(n) >= 5)[:, None]], 1).astype(np.float32)
+
+    src = write_v30(tmp_path / "berkeley_rpt", lengths=(30, 27), size=(480, 640), state_fn=joints,
+                    action_fn=deltas, camera="observation.images.hand_image")
+    assert main(["import", "--lerobot", str(src), "--recipe", "berkeley_rpt", "--image-size", "32",
+                 "--out", str(tmp_path / "paper"), "--quiet"]) == 0
+    for name in ("franka", "paper"):
+        assert main(["encode", "--data", str(tmp_path / name), "--encoder", str(encoder), "--out",
+                     str(tmp_path / f"{name}_enc"), "--quiet"]) == 0
+    assert read_meta(tmp_path / "paper_enc")["robot"] != read_meta(tmp_path / "franka_enc")["robot"]
+    tiny = ["--config", "hidden_dim=32", "num_heads=2", "num_blocks=1", "context_length=4"]
+    assert main(["pretrain", "--data", str(tmp_path / "franka_enc"), str(tmp_path / "paper_enc"), "--epochs", "1",
+                 "--batch-size", "16", "--out", str(tmp_path / "pre"), "--quiet", *tiny]) == 0
+    assert len(load_checkpoint(tmp_path / "pre", kind="pretrain")["embodiments"]) == 2
+    assert main(["finetune", "--data", str(tmp_path / "paper_enc"), "--init", str(tmp_path / "pre"), "--epochs", "1",
+                 "--batch-size", "16", "--val-fraction", "0", "--out", str(tmp_path / "ft"), "--quiet"]) == 0
+    assert load_checkpoint(tmp_path / "ft", kind="finetune")["chunk_size"] >= 1
