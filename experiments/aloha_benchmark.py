@@ -114,17 +114,11 @@ def main() -> None:
                     config=scratch_config if arm == "scratch" else (), temporal_ensemble=args.temporal_ensemble)))
                 runs.setdefault((arm, args.demos), []).append(run)
                 job_runs[jobs[-1].name] = run
-        grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
-                      report_only=args.report_only,
-                      on_done=lambda job, r=job_runs, p=points: grid.save_point(r[job.name], p))
+        grid.run_point_jobs(jobs, job_runs, points, args, log_dir=work / "logs")
         if args.dry_run:
             continue
-        flags = {}
-        for key, point_runs in runs.items():
-            found = compare.outcomes([r / "eval" / "results.json" for r in point_runs])
-            if found is not None:
-                flags[key] = found
-        argv = ["python", *[a for a in sys.argv if a != "--report-only"]]
+        flags = compare.point_flags(runs)
+        argv = grid.script_argv()
         published = "\n".join(f"- {line}" for line in PUBLISHED[task])
         compare.write_comparison(
             task_results, title=f"ALOHA {task.removeprefix('aloha_')}: {', '.join(args.arms)} from {args.demos} "

@@ -47,6 +47,17 @@ def outcomes(evaluations: Sequence[pathlib.Path]) -> np.ndarray | None:
     return np.array([f[:episodes] for f in flags], dtype=bool)
 
 
+def point_flags(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "eval") -> dict[Any, np.ndarray]:
+    """:func:`outcomes` of every point whose seeds' runs (``runs[key]``) have all been evaluated
+    (``<run>/<eval_dir>/results.json``); points still missing an evaluation are left out."""
+    flags = {}
+    for key, point_runs in runs.items():
+        found = outcomes([run / eval_dir / "results.json" for run in point_runs])
+        if found is not None:
+            flags[key] = found
+    return flags
+
+
 def summarize(flags: np.ndarray) -> dict[str, Any]:
     """An arm's pooled rate, its 95% interval (hierarchical bootstrap; Wilson with one seed), per-seed rates."""
     seeds, episodes = flags.shape

@@ -113,18 +113,13 @@ def main() -> None:
                     eval_episodes=episodes, seed=seed, config=config, temporal_ensemble=args.temporal_ensemble)))
                 runs.setdefault((init, demos), []).append(run)
                 job_runs[run.name] = run
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
-                  report_only=args.report_only, on_done=lambda job: grid.save_point(job_runs[job.name], points))
+    grid.run_point_jobs(jobs, job_runs, points, args, log_dir=work / "logs")
     if args.dry_run:
         return
-    flags = {}
-    for key, point_runs in runs.items():
-        found = compare.outcomes([r / "eval" / "results.json" for r in point_runs])
-        if found is not None:
-            flags[key] = found
+    flags = compare.point_flags(runs)
     from rpt_torchrl.pipeline import machine_description
 
-    argv = ["python", *[a for a in sys.argv if a != "--report-only"]]
+    argv = grid.script_argv()
     table = compare.write_comparison(
         results, title="ALOHA transfer cube from pre-training across robots", x_name="demos", flags=flags,
         arms=args.inits, xs=args.demos, reference=args.inits[0], argv=argv, machine=machine_description(),

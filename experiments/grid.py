@@ -204,6 +204,20 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
         raise RuntimeError("some experiment jobs failed:\n" + "\n".join(failures))
 
 
+def run_point_jobs(jobs: Sequence[Job], runs: dict[str, pathlib.Path], points: pathlib.Path,
+                   args: argparse.Namespace, *, log_dir: pathlib.Path, files: dict[str, str] | None = None) -> None:
+    """:func:`run_jobs` with the script's ``--parallel``, ``--dry-run`` and ``--report-only``, saving each
+    finished job's run (``runs[job.name]``) into ``points`` at once (:func:`save_point`)."""
+    run_jobs(jobs, parallel=args.parallel, log_dir=log_dir, dry_run=args.dry_run, report_only=args.report_only,
+             on_done=lambda job: save_point(runs[job.name], points, files=files or POINT_FILES))
+
+
+def script_argv() -> list[str]:
+    """The command that ran this experiment script, as its tables record it (``--report-only`` left out:
+    the recorded command is the one that runs the points)."""
+    return ["python", *[a for a in sys.argv if a != "--report-only"]]
+
+
 POINT_FILES = {"summary.json": "finetune/summary.json", "results.json": "eval/results.json"}
 """What a finished point keeps in the repository (``results/<experiment>/…/points/<run>/``): the
 fine-tuning summary and the evaluation's results, per-episode records included."""

@@ -120,9 +120,9 @@ def write_table(results: pathlib.Path, rows: list[dict], chosen: dict[str, str],
     from rpt_torchrl.atomic import write_json_atomic, write_text_atomic
     from rpt_torchrl.pipeline import machine_description
 
-    argv = [a for a in sys.argv if a != "--report-only"]
+    argv = grid.script_argv()
     lines = [f"# Peer hyper-parameter search on {args.task} ({args.demos} demos, {args.epochs} epochs, seed 0)", "",
-             f"`python {shlex.join(argv)}`", "", f"Machine: {machine_description()}.", "",
+             f"`{shlex.join(argv)}`", "", f"Machine: {machine_description()}.", "",
              "Scored by the held-out BC loss every arm reports (lower is better); **bold**: the chosen setting.",
              "", "| method | setting | --config | lr | val BC loss | own objective | steps | seconds |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]

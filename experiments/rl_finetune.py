@@ -72,11 +72,11 @@ def main() -> None:
     jobs = []
     for arm in args.arms:
         run = work / arm
-        grid.restore_point(run, points, files=POINT_FILES)
         source = pathlib.Path(args.bc_from) / f"{arm}_{args.demos}" / "finetune" if args.bc_from else None
         if source is not None and (source / "checkpoint.pt").exists() and not (run / "finetune").exists():
-            run.mkdir(parents=True, exist_ok=True)
+            run.mkdir(parents=True, exist_ok=True)  # linked before restoring: a restored summary would block it
             (run / "finetune").symlink_to(source.resolve(), target_is_directory=True)
+        grid.restore_point(run, points, files=POINT_FILES)
         bc = grid.finetune_steps(data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run,
                                  task=args.task, episodes=args.demos, epochs=args.epochs, eval_episodes=0,
                                  config=grid.trunk_overrides(paths["pretrain"]) if arm == "scratch" else (),
@@ -87,9 +87,8 @@ def main() -> None:
                                    rl_step(run, task=args.task, steps=args.steps, workers=args.workers,
                                            extra=shlex.split(args.rl_args)),
                                    evaluate_step(run / "rl", run / "after", **{**settings, "temporal_ensemble": None})]))
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
-                  report_only=args.report_only,
-                  on_done=lambda job: grid.save_point(work / job.name, points, files=POINT_FILES))
+    grid.run_point_jobs(jobs, {job.name: work / job.name for job in jobs}, points, args, log_dir=work / "logs",
+                        files=POINT_FILES)
     if args.dry_run:
         return
     write_table(results, work, args, jobs)
@@ -116,14 +115,15 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
             costs.append({"arm": arm, "iterations": len(history), "env_steps": history[-1]["frames"] if history else 0,
                           "wall_s": round(wall, 1), "collect_s": round(sum(h["collect_s"] for h in history), 1),
                           "steps_per_s": round(history[-1]["frames"] / max(wall, 1e-9), 1) if history else 0,
-                          "train_success": [h["success_rate"] for h in history]})
+                          "train_success": [h["success_rate"] for h in history],
+                          "correction": [h.get("correction") for h in history]})
     if ("rpt", "after") in flags and ("scratch", "after") in flags:
         diffs.append({"arms": "after RL: rpt - scratch", **compare.difference(flags["rpt", "after"],
                                                                                flags["scratch", "after"])})
     if ("rpt", "before") in flags and ("scratch", "before") in flags:
         diffs.append({"arms": "before RL: rpt - scratch", **compare.difference(flags["rpt", "before"],
                                                                                 flags["scratch", "before"])})
-    argv = ["python", *[a for a in sys.argv if a != "--report-only"]]
+    argv = grid.script_argv()
     lines = [f"# RL fine-tuning on {args.task}: behaviour cloning ({args.demos} demos) before and after "
              f"{args.steps} env steps of residual PPO", "", f"`{shlex.join(argv)}`", "",
              f"Machine: {machine_description()}.", "",
@@ -141,11 +141,12 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
                          f"{100 * n_low:+.1f} to {100 * n_high:+.1f} | {'**yes**' if d['established'] else 'no'} |")
     if costs:
         lines += ["", "| arm | RL iterations | env steps | wall time | steps/s | training episodes' success per "
-                  "iteration |", "| --- | --- | --- | --- | --- | --- |"]
+                  "iteration (%) | mean correction per iteration (demo std) |", "| --- | --- | --- | --- | --- | --- | --- |"]
         for c in costs:
             trace = " ".join("–" if s is None else f"{100 * s:.0f}" for s in c["train_success"])
+            drift = " ".join("–" if d is None else f"{d:.3f}" for d in c["correction"])  # older runs lack it
             lines.append(f"| {c['arm']} | {c['iterations']} | {c['env_steps']} | {c['wall_s'] / 60:.1f} min | "
-                         f"{c['steps_per_s']} | {trace} |")
+                         f"{c['steps_per_s']} | {trace} | {drift} |")
     missing = [f"{arm} {stage}" for arm in args.arms for stage in ("before", "after") if (arm, stage) not in flags]
     table = {"command": shlex.join(argv), "machine": machine_description(), "rows": rows, "differences": diffs,
              "costs": costs, "not_measured": missing}

@@ -63,18 +63,13 @@ def main() -> None:
                     method=arm if arm in ("act", "diffusion") else "rpt",
                     config=scratch_config if arm == "scratch" else (), **grid.policy_settings(args))))
                 runs.setdefault((arm, demos), []).append(run)
-    grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
-                  report_only=args.report_only, on_done=lambda job: grid.save_point(work / job.name, points))
+    grid.run_point_jobs(jobs, {job.name: work / job.name for job in jobs}, points, args, log_dir=work / "logs")
     if args.dry_run:
         return
-    flags = {}
-    for key, point_runs in runs.items():
-        found = compare.outcomes([r / "eval" / "results.json" for r in point_runs])
-        if found is not None:
-            flags[key] = found
+    flags = compare.point_flags(runs)
     from rpt_torchrl.pipeline import machine_description
 
-    argv = ["python", *[a for a in sys.argv if a != "--report-only"]]
+    argv = grid.script_argv()
     table = compare.write_comparison(
         results, title=f"Sample complexity on {args.task}: {', '.join(args.arms)}", x_name="demos", flags=flags,
         arms=args.arms, xs=args.demos, reference=args.arms[0], argv=argv, machine=machine_description(),

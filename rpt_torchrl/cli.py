@@ -354,7 +354,8 @@ def _cmd_rl_finetune(args: argparse.Namespace) -> int:
         rate = "-" if entry["success_rate"] is None else f"{entry['success_rate']:.0%}"
         ret = "-" if entry["mean_return"] is None else f"{entry['mean_return']:.2f}"
         print(f"iteration {entry['iteration']}/{config.iterations}: {entry['frames']} env steps, "
-              f"{entry['episodes']} episodes ended, success {rate}, return {ret}"
+              f"{entry['episodes']} episodes ended, success {rate}, return {ret}, "
+              f"correction {entry['correction']:.3f} std"
               + (" (critic warm-up)" if entry["critic_only"] else "")
               + f", {entry['steps_per_s']:.0f} steps/s", flush=True)
 

@@ -413,3 +413,19 @@ def test_rl_finetune_experiment_on_the_tiny_run(tiny_run, tmp_path):
     again = _experiment("rl_finetune.py", tiny_run, tmp_path, "--demos", "2", "--steps", "40", "--workers", "1",
                         "--rl-args", rl_args)
     assert not [line for line in again["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl" in line]
+    assert all(h["correction"] >= 0 for h in json.loads((points / "progress.json").read_text()))
+    # a variant on a fresh work directory: the BC actor linked from --bc-from, its committed
+    # before-evaluation restored; only RL and the after-evaluation run
+    bc_from = tmp_path / "grid"
+    (bc_from / "rpt_2").mkdir(parents=True)
+    (bc_from / "rpt_2" / "finetune").symlink_to(work / "rpt" / "finetune", target_is_directory=True)
+    variant = tmp_path / "variant"
+    kept = variant / "results" / "pick" / "points" / "rpt"
+    kept.mkdir(parents=True)
+    for name in ("before.json", "bc_summary.json"):
+        (kept / name).write_text((ran["results"] / "pick" / "points" / "rpt" / name).read_text())
+    ran = _experiment("rl_finetune.py", tiny_run, variant, "--demos", "2", "--steps", "40", "--workers", "1",
+                      "--arms", "rpt", "--bc-from", str(bc_from), "--rl-args", rl_args + " --lr 1e-3")
+    commands = [line for line in ran["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl" in line]
+    assert [line.split("rpt-torchrl ")[1].split()[0] for line in commands] == ["rl-finetune", "evaluate"]
+    assert (variant / "work" / "pick" / "rpt" / "finetune").is_symlink()

@@ -172,6 +172,10 @@ def test_rl_finetune_trains_resumes_and_evaluates_through_the_cli(bc_run, tmp_pa
     assert [h["iteration"] for h in history] == [1, 2, 3] and history[-1]["frames"] == 120
     assert [h["critic_only"] for h in history] == [True, False, False]
     assert all(0 <= h["success_rate"] <= 1 for h in history if h["success_rate"] is not None)
+    # the policy's drift from behaviour cloning, as each iteration's states saw it: none until the
+    # first policy update (after the warm-up iteration), then some, within the bound
+    assert [h["correction"] for h in history[:2]] == [0.0, 0.0] and 0 < history[2]["correction"] <= 0.2
+    assert all(h["exploration_scale"] > 0 for h in history)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["finished"] and (out / "progress.png").exists()
     # each start of the collector practised on a fresh block of layouts, recorded

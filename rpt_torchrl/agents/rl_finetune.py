@@ -317,11 +317,12 @@ def rl_finetune(
                 "success_rate": (sum(s for s, _ in episodes) / len(episodes)) if episodes else None,
                 "mean_return": (sum(r for _, r in episodes) / len(episodes)) if episodes else None,
                 "critic_only": iteration["index"] < config.critic_warmup,
+                **_policy_drift(data, config.bound),
                 "collect_s": round(collected - started, 2),
                 "steps_per_s": round(data.numel() / max(collected - started, 1e-9), 1),
             }
-            record["history"].append(entry)  # saved with this iteration's weights by the loop's checkpoint
-            trainer.run(stop_after=config.updates_per_iteration)
+            record["history"].append(entry)  # saved with this iteration's weights, in its one checkpoint below
+            trainer.run(stop_after=config.updates_per_iteration, checkpoint=False)
             iteration["index"] += 1
             done_this_call += 1
             entry.update(update_s=round(time.perf_counter() - collected, 2), loss=trainer.history["train"][-1][1])
@@ -336,6 +337,15 @@ def rl_finetune(
     finally:
         collector.shutdown()
     return _summary(out, record, config, finished=iteration["index"] >= config.iterations)
+
+
+def _policy_drift(data: TensorDictBase, bound: float) -> dict[str, float]:
+    """How far the sampling policy is from the behaviour-cloned one on this iteration's states, in
+    demonstration standard deviations: the mean size of its deterministic correction
+    ``bound * tanh(loc)`` (0 at the start), and its exploration scale (before the tanh)."""
+    loc, scale = data.get("loc"), data.get("scale")
+    return {"correction": round(float((bound * torch.tanh(loc)).abs().mean()), 5),
+            "exploration_scale": round(float(scale.mean()), 4)}
 
 
 def _finished_episodes(data: TensorDictBase, running: dict[int, float]) -> list[tuple[bool, float]]:

@@ -384,8 +384,12 @@ class Trainer:
         """Seconds of training, those of earlier calls of a resumed run included."""
         return self._elapsed_before + time.perf_counter() - self._started
 
-    def run(self, *, stop_after: int | None = None) -> dict[str, Any]:
-        """Trains to the end (or ``stop_after`` more steps, then checkpoints); returns the summary."""
+    def run(self, *, stop_after: int | None = None, checkpoint: bool = True) -> dict[str, Any]:
+        """Trains to the end (or ``stop_after`` more steps, then checkpoints); returns the summary.
+
+        ``checkpoint=False`` leaves every checkpoint to the caller, which calls :meth:`save` once it has
+        added its own records of these steps to ``extra`` (RL fine-tuning: one write per iteration).
+        """
         config, info, n = self.config, self.dist_info, self.steps_per_epoch
         self._started = self._last_plot = time.perf_counter()
         bar = None
@@ -409,8 +413,9 @@ class Trainer:
             stopping = stop_after is not None and steps_this_call >= stop_after
             if self.step % n == 0 and ((self.step // n) % config.val_every == 0 or self.step == self.total_steps):
                 self.validate()
-                self.save()
-            elif stopping or (self.checkpoint_every and self.step % self.checkpoint_every == 0):
+                if checkpoint:
+                    self.save()
+            elif checkpoint and (stopping or (self.checkpoint_every and self.step % self.checkpoint_every == 0)):
                 self.save()
             if stopping:
                 break
