@@ -357,6 +357,8 @@ def _cmd_rl_finetune(args: argparse.Namespace) -> int:
               f"{entry['episodes']} episodes ended, success {rate}, return {ret}, "
               f"correction {entry['correction']:.3f} std"
               + (" (critic warm-up)" if entry["critic_only"] else "")
+              + (f", {entry['trained_steps']} steps of {entry['groups']['written_groups']} groups so far"
+                 if "groups" in entry else "")
               + f", {entry['steps_per_s']:.0f} steps/s", flush=True)
 
     summary = rl_finetune(args.policy, args.out, task=args.task, config=config, encoder=args.encoder,
@@ -636,12 +638,12 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
 
 _RL_FIELDS = ("frames_per_batch", "workers", "ppo_epochs", "minibatch_size", "lr", "gamma", "lmbda", "clip_epsilon",
               "entropy_coeff", "critic_coeff", "grad_clip", "critic_warmup", "bound", "init_scale", "decay",
-              "max_steps", "seed")
+              "max_steps", "advantage", "group_size", "seed")
 """The :class:`~rpt_torchrl.agents.rl_finetune.RLConfig` fields ``rl-finetune`` sets by their own names."""
 
 
 def _rl_finetune_options(parser: argparse.ArgumentParser) -> None:
-    from rpt_torchrl.agents.rl_finetune import RLConfig
+    from rpt_torchrl.agents.rl_finetune import ADVANTAGES, RLConfig
 
     d = _field_defaults(RLConfig)
     parser.add_argument("--policy", required=True,
@@ -655,14 +657,18 @@ def _rl_finetune_options(parser: argparse.ArgumentParser) -> None:
              "lr": "Adam's learning rate", "gamma": "discount", "lmbda": "GAE's lambda",
              "clip_epsilon": "PPO's ratio clip", "entropy_coeff": "entropy bonus (0: none)",
              "critic_coeff": "value-loss weight", "grad_clip": "gradient-norm clip",
-             "critic_warmup": "first iterations that train the critic alone",
+             "critic_warmup": "first iterations that train the critic alone (default: 1 with gae, 0 with group)",
+             "advantage": "gae: a critic's GAE; group: GRPO's group-relative success, group-size episodes a layout",
+             "group_size": "episodes per layout with --advantage group",
              "bound": "largest correction per action dimension, in demonstration standard deviations",
              "init_scale": "initial standard deviation of the correction (before its tanh)",
              "decay": "the behaviour-cloned actor's temporal-ensemble exponent (ACT's m)",
              "max_steps": "episode length (default: the task's)", "seed": "seeds the networks and the sampling"}
     for name in _RL_FIELDS:
         kind = type(d[name]) if d[name] is not None else int
-        parser.add_argument("--" + name.replace("_", "-"), type=kind, default=d[name], help=helps[name])
+        choices = ADVANTAGES if name == "advantage" else None
+        parser.add_argument("--" + name.replace("_", "-"), type=kind, default=d[name], choices=choices,
+                            help=helps[name])
     parser.add_argument("--hidden", type=int, nargs="+", default=list(d["hidden"]),
                         help="hidden widths of the residual and value MLPs")
     parser.add_argument("--encoder", default=None,

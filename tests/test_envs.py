@@ -68,6 +68,23 @@ class TestSpecs:
         check_env_specs(serial)
         serial.close()
 
+    def test_episode_seeder_repeats_layouts_in_groups(self):
+        from rpt_torchrl.data import EpisodeSeeder
+
+        def seeded():
+            return make_env("pick", from_pixels=False).append_transform(EpisodeSeeder(range(4), seed=10,
+                                                                                      episodes_per_layout=2))
+
+        check_env_specs(seeded())
+        env = seeded()
+        resets = [env.reset() for _ in range(4)]
+        layouts = [r["privileged", "object_pos"] for r in resets]
+        assert [int(r["episode"]) for r in resets] == [0, 1, 2, 3]
+        assert torch.equal(layouts[0], layouts[1]) and torch.equal(layouts[2], layouts[3])
+        assert not torch.equal(layouts[1], layouts[2])
+        with pytest.raises(ValueError, match="episodes_per_layout must be a positive int"):
+            EpisodeSeeder(range(4), episodes_per_layout=0)
+
 
 def _seeded_env(ids):
     from rpt_torchrl.data import EpisodeSeeder

@@ -17,6 +17,7 @@ from rpt_torchrl.agents.residual import (
     residual_transforms,
     value_network,
 )
+from rpt_torchrl.agents.group_advantage import GroupRelativeAdvantage
 from rpt_torchrl.agents.rl_finetune import RL_SEED, RLConfig
 
 
@@ -142,10 +143,59 @@ def test_transforms_refuse_what_they_cannot_run():
     (dict(gamma=1.5), "gamma must be in"),
     (dict(critic_warmup=-1), "critic_warmup must be an int >= 0"),
     (dict(bound=0.0), "bound must be > 0"),
+    (dict(advantage="vtrace"), "advantage must be one of"),
+    (dict(advantage="group", critic_warmup=1), "has no critic"),
+    (dict(advantage="group", group_size=1), "group_size must be an int >= 2"),
 ])
 def test_config_errors_name_the_field(bad, message):
     with pytest.raises(ValueError, match=message):
         RLConfig(**bad)
+
+
+def _steps(episodes, successes, dones):
+    """A collector batch [1, T] of success-reward steps."""
+    shape = (1, len(episodes))
+    return TensorDict({"episode": torch.tensor([episodes]),
+                       "next": {"reward": torch.tensor([successes], dtype=torch.float32).reshape(*shape, 1),
+                                "done": torch.tensor([dones]).reshape(*shape, 1)}}, shape)
+
+
+def test_group_advantage_waits_for_whole_episodes_and_groups_across_workers_and_batches():
+    grouped = GroupRelativeAdvantage(2)
+    # worker 0 runs episodes 0 and 2, worker 1 runs 1 and 3; group k is episodes 2k, 2k+1
+    first = torch.cat([_steps([0, 0, 2], [0, 1, 0], [False, True, False]),
+                       _steps([1, 1, 3], [0, 0, 0], [False, False, False])])
+    assert grouped(first) is None and grouped.pending_episodes == 4
+    second = torch.cat([_steps([2, 2, 4], [0, 0, 0], [False, True, False]),
+                        _steps([1, 3, 3], [0, 0, 0], [True, False, True])])
+    out = grouped(second)
+    # group 0 (one success, one failure) comes back whole, episode 1 with its steps of both batches;
+    # group 1 failed twice: no signal, dropped
+    assert out["episode"].tolist() == [0, 0, 1, 1, 1]
+    assert torch.allclose(out["advantage"].squeeze(-1), torch.tensor([1, 1, -1, -1, -1]) * 0.5 ** 0.5)
+    assert grouped.stats == {"written_groups": 1, "dropped_groups": 1} and grouped.pending_episodes == 1
+    with pytest.raises(ValueError, match="group_size must be an int >= 2"):
+        GroupRelativeAdvantage(1)
+    with pytest.raises(ValueError, match=r"collector batch \[workers, T\]"):
+        grouped(_steps([5], [0], [True])[0])
+
+
+def test_group_advantages_train_the_residual_policy_without_a_critic():
+    from torchrl.objectives import ClipPPOLoss
+
+    policy = residual_actor(16, torch.zeros(8), torch.ones(8), hidden=(32,))
+    grouped = GroupRelativeAdvantage(2)
+    batch = _steps([0, 0, 1, 1], [0, 1, 0, 0], [False, True, False, True])
+    batch.update(TensorDict({BASE_FEATURES_KEY: torch.randn(1, 4, 16), BASE_ACTION_KEY: torch.randn(1, 4, 8)},
+                            [1, 4]))
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        policy(batch)
+    trained = grouped(batch)
+    loss = ClipPPOLoss(policy, None, critic_coeff=None, normalize_advantage=False)
+    terms = loss(trained)
+    assert "loss_critic" not in terms.keys() and torch.isfinite(terms["loss_objective"])
+    terms["loss_objective"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())
 
 
 @pytest.mark.slow
@@ -191,6 +241,31 @@ def test_rl_finetune_trains_resumes_and_evaluates_through_the_cli(bc_run, tmp_pa
                  "--out", str(tmp_path / "ev2"), "--quiet"]) == 2
     assert main(["evaluate", "--policy", str(out), "--task", "pick", "--episodes", "2", "--replan-interval", "4",
                  "--out", str(tmp_path / "ev3"), "--quiet"]) == 2
+
+
+@pytest.mark.slow
+def test_rl_finetune_with_group_advantages_runs_groups_of_layouts_through_the_cli(bc_run, tmp_path):
+    from rpt_torchrl.cli import main
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+
+    out = tmp_path / "grpo"
+    assert main(["rl-finetune", "--policy", str(bc_run), "--task", "pick", "--out", str(out), "--steps", "60",
+                 "--frames-per-batch", "30", "--minibatch-size", "10", "--workers", "1", "--max-steps", "5",
+                 "--hidden", "16", "--advantage", "group", "--group-size", "2", "--quiet"]) == 0
+    payload = load_checkpoint(out)
+    assert set(payload["model"]) == {"policy"}  # no critic
+    assert payload["rl"]["config"]["advantage"] == "group" and payload["rl"]["config"]["critic_warmup"] == 0
+    history = json.loads((out / "progress.json").read_text())
+    assert [h["critic_only"] for h in history] == [False, False]
+    # 5-step episodes: 6 end per iteration, 3 groups; the tiny actor never succeeds, so every group
+    # is dropped (no signal), nothing is trained on and the policy stays the behaviour-cloned one
+    assert [h["episodes"] for h in history] == [6, 6]
+    assert [h["groups"] for h in history] == [{"written_groups": 0, "dropped_groups": 3},
+                                              {"written_groups": 0, "dropped_groups": 6}]
+    assert [h["trained_steps"] for h in history] == [0, 0] and [h["loss"] for h in history] == [None, None]
+    assert all(h["correction"] == 0.0 for h in history)
+    assert main(["evaluate", "--policy", str(out), "--task", "pick", "--episodes", "2", "--workers", "1",
+                 "--out", str(tmp_path / "ev"), "--quiet"]) == 0
 
 
 @pytest.mark.slow

@@ -4,14 +4,19 @@ TorchRL's pieces throughout: a :class:`~torchrl.collectors.Collector` over a ``P
 :func:`~rpt_torchrl.policy.policy_env` workers, each with the frozen vision
 (``LatentVisionTransform``), the frozen behaviour-cloned actor
 (:class:`~rpt_torchrl.agents.residual.BasePolicyTransform`) and the residual action; TorchRL's
-``ProbabilisticActor`` (``TanhNormal``) and ``ValueOperator``; :class:`~torchrl.objectives.value.GAE`
-advantages and :class:`~torchrl.objectives.ClipPPOLoss`. The optimisation runs on the project's
+``ProbabilisticActor`` (``TanhNormal``) and :class:`~torchrl.objectives.ClipPPOLoss`, with one of two
+advantages (``advantage``): ``"gae"``, :class:`~torchrl.objectives.value.GAE` on a
+``ValueOperator`` critic, or ``"group"``, GRPO's group-relative advantage
+(:class:`~rpt_torchrl.agents.group_advantage.GroupRelativeAdvantage`, TorchRL's ``MCAdvantage``):
+``group_size`` episodes per layout, each episode's success against its group's, no critic. The optimisation runs on the project's
 one training loop (:class:`~rpt_torchrl.train.loop.Trainer`: one "epoch" of it is one PPO
 iteration's updates), so a run checkpoints atomically after every iteration and resumes exactly
 where it stopped (``resume=True``), random states included.
 
 Each iteration collects ``frames_per_batch`` env steps with the sampling policy, computes GAE with
-the current critic, then makes ``ppo_epochs`` passes of minibatches. The first
+the current critic (or takes the steps of the layout groups this batch completed, with their
+group-relative advantages: an iteration that completes none makes no update), then makes
+``updates_per_iteration`` minibatch updates (``ppo_epochs`` passes of ``frames_per_batch`` steps). The first
 ``critic_warmup`` iterations train the critic alone (the policy stays the behaviour-cloned one
 while the critic learns what its states are worth). Progress per iteration: the success rate and
 the return of the episodes that ended in it, the env steps so far, steps per second.
@@ -36,6 +41,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType
 
+from rpt_torchrl.agents.group_advantage import GroupRelativeAdvantage
 from rpt_torchrl.agents.residual import residual_actor, residual_transforms, value_network
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.keys import EPISODE_KEY, SUCCESS_KEY
@@ -44,6 +50,8 @@ RL_SEED = 2_000_000
 """Base seed of RL fine-tuning's training layouts (a resumed run moves on by :data:`SEEDS_PER_START`)."""
 SEEDS_PER_START = 1_000_000
 """Seeds reserved for one start (or resume) of the collector: its episode ids stay below this."""
+ADVANTAGES = ("gae", "group")
+"""The advantages :class:`RLConfig` offers."""
 
 
 @dataclasses.dataclass
@@ -63,12 +71,15 @@ class RLConfig:
         entropy_coeff: weight of the entropy bonus (0: none).
         critic_coeff: weight of the value loss.
         grad_clip: gradient-norm clip.
-        critic_warmup: iterations that train the critic alone, before the policy moves.
+        critic_warmup: iterations that train the critic alone, before the policy moves
+            (``None``: 1 with ``"gae"``, 0 with ``"group"``, which has no critic).
         bound: the largest correction per action dimension, in demonstration standard deviations.
         init_scale: the correction's initial (pre-tanh) standard deviation.
         hidden: hidden widths of the residual and value MLPs.
         decay: the base actor's temporal-ensemble exponent (as ``evaluate --temporal-ensemble``).
         max_steps: episode length (``None``: the task's).
+        advantage: ``"gae"`` (a critic) or ``"group"`` (group-relative, no critic).
+        group_size: episodes per layout with ``"group"``.
         seed: seeds the networks, the sampling and the minibatches.
 
     Examples:
@@ -78,6 +89,8 @@ class RLConfig:
         Traceback (most recent call last):
         ...
         ValueError: frames_per_batch must be a positive int; got 0.
+        >>> RLConfig(advantage="group").critic_warmup
+        0
     """
 
     total_frames: int = 20_000
@@ -92,15 +105,26 @@ class RLConfig:
     entropy_coeff: float = 0.0
     critic_coeff: float = 0.5
     grad_clip: float = 0.5
-    critic_warmup: int = 1
+    critic_warmup: int | None = None
     bound: float = 0.2
     init_scale: float = 0.5
     hidden: tuple[int, ...] = (256, 256)
     decay: float = 0.01
     max_steps: int | None = None
+    advantage: str = "gae"
+    group_size: int = 4
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.advantage not in ADVANTAGES:
+            raise ValueError(f"advantage must be one of {ADVANTAGES}; got {self.advantage!r}.")
+        if self.critic_warmup is None:
+            self.critic_warmup = 1 if self.advantage == "gae" else 0
+        if self.advantage == "group" and self.critic_warmup:
+            raise ValueError(f"critic_warmup={self.critic_warmup}, but advantage='group' has no critic: "
+                             "leave critic_warmup unset (or 0).")
+        if isinstance(self.group_size, bool) or not isinstance(self.group_size, int) or self.group_size < 2:
+            raise ValueError(f"group_size must be an int >= 2 (episodes per layout); got {self.group_size!r}.")
         for name in ("total_frames", "frames_per_batch", "workers", "ppo_epochs", "minibatch_size"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -246,10 +270,15 @@ def rl_finetune(
 
     torch.manual_seed(config.seed)
     policy, critic = agent_networks(actor, config)
-    loss = ClipPPOLoss(policy, critic, clip_epsilon=config.clip_epsilon, entropy_bonus=config.entropy_coeff > 0,
-                       entropy_coeff=config.entropy_coeff or None, critic_coeff=config.critic_coeff,
-                       loss_critic_type="l2", normalize_advantage=True)
-    advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=critic, average_gae=False)
+    grouped = config.advantage == "group"
+    # Group advantages arrive normalized within their group: normalizing them again over a
+    # minibatch would mix groups.
+    loss = ClipPPOLoss(policy, None if grouped else critic, clip_epsilon=config.clip_epsilon,
+                       entropy_bonus=config.entropy_coeff > 0, entropy_coeff=config.entropy_coeff or None,
+                       critic_coeff=None if grouped else config.critic_coeff, loss_critic_type="l2",
+                       normalize_advantage=not grouped)
+    advantage = (GroupRelativeAdvantage(config.group_size) if grouped
+                 else GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=critic, average_gae=False))
     batch: dict[str, TensorDictBase] = {}
     order: list[torch.Tensor] = []
     iteration = {"index": 0}
@@ -273,7 +302,7 @@ def rl_finetune(
     train_config = TrainConfig(epochs=config.iterations, batch_size=config.minibatch_size, lr=config.lr,
                                weight_decay=0.0, warmup_epochs=0, grad_clip=config.grad_clip, val_fraction=0.0,
                                logger="none", seed=config.seed, schedule="constant")
-    modules = torch.nn.ModuleDict({"policy": policy, "critic": critic})
+    modules = torch.nn.ModuleDict({"policy": policy} if grouped else {"policy": policy, "critic": critic})
     trainer = Trainer(kind="rl_finetune", loss_module=loss_module, sample=sample,
                       steps_per_epoch=config.updates_per_iteration, config=train_config,
                       updates=[Update(modules.named_parameters())], out=out, identity=identity,
@@ -285,7 +314,7 @@ def rl_finetune(
     record = dict(saved.get("rl", {"history": [], "seed_ranges": [], "frames": 0}))
     record.update(config=config.to_dict(), decay=config.decay, task=task)
     trainer.extra.update(rl=record, base=_base_fields(base_payload, policy_run))
-    iteration["index"] = trainer.step // config.updates_per_iteration
+    iteration["index"] = len(record["history"])  # an iteration's entry is saved with its weights
     if iteration["index"] >= config.iterations:
         return _summary(out, record, config, finished=True)
 
@@ -294,7 +323,7 @@ def rl_finetune(
         task, num_envs=config.workers, episodes=SEEDS_PER_START, seed=seed, parallel=config.workers > 1,
         encoder=vision, context_length=context_length, cameras=cameras, image_size=image_size,
         image_mean=loaded["mean"], image_std=loaded["std"], max_steps=config.max_steps,
-        transforms=functools.partial(residual_transforms, actor, decay=config.decay, bound=config.bound))
+        episodes_per_layout=config.group_size if grouped else 1, transforms=functools.partial(residual_transforms, actor, decay=config.decay, bound=config.bound))
     record["seed_ranges"].append([seed, seed])
     collector = Collector(env, policy, frames_per_batch=config.frames_per_batch,
                           total_frames=config.frames_per_batch * (config.iterations - iteration["index"]),
@@ -305,11 +334,10 @@ def rl_finetune(
     try:
         for data in collector:
             collected = time.perf_counter()
-            with torch.no_grad():
-                data = advantage(data)
-            batch["data"] = data.reshape(-1)
-            order.clear()
             episodes = _finished_episodes(data, running_return)
+            with torch.no_grad():
+                trained = advantage(data) if grouped else advantage(data).reshape(-1)
+            order.clear()
             record["frames"] += data.numel()
             record["seed_ranges"][-1][1] = seed + int(data.get(EPISODE_KEY).max())
             entry = {
@@ -320,12 +348,17 @@ def rl_finetune(
                 **_policy_drift(data, config.bound),
                 "collect_s": round(collected - started, 2),
                 "steps_per_s": round(data.numel() / max(collected - started, 1e-9), 1),
+                "trained_steps": 0 if trained is None else trained.numel(),
+                **({"groups": advantage.stats, "pending_episodes": advantage.pending_episodes} if grouped else {}),
             }
             record["history"].append(entry)  # saved with this iteration's weights, in its one checkpoint below
-            trainer.run(stop_after=config.updates_per_iteration, checkpoint=False)
+            if trained is not None:
+                batch["data"] = trained
+                trainer.run(stop_after=config.updates_per_iteration, checkpoint=False)
             iteration["index"] += 1
             done_this_call += 1
-            entry.update(update_s=round(time.perf_counter() - collected, 2), loss=trainer.history["train"][-1][1])
+            entry.update(update_s=round(time.perf_counter() - collected, 2),
+                         loss=trainer.history["train"][-1][1] if trained is not None else None)
             trainer.save()
             write_json_atomic(out / "progress.json", record["history"])
             _plot_progress(record["history"], out / "progress.png", plot_curves)

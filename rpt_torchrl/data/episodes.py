@@ -26,6 +26,9 @@ class EpisodeSeeder(Transform):
     Keyword Args:
         seed: base seed; episode ``i`` resets the env's random state with ``seed + i``.
         episode_key: where the id is written (``"episode"``), on reset and on every step.
+        episodes_per_layout: episode ``i`` is seeded ``seed + i // episodes_per_layout``, so
+            consecutive ids share a layout (the groups of group-relative RL advantages). Defaults to
+            ``1``: every episode its own layout.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
@@ -36,10 +39,14 @@ class EpisodeSeeder(Transform):
         (7, 9)
     """
 
-    def __init__(self, episode_ids: Iterable[int], *, seed: int = 0, episode_key=EPISODE_KEY) -> None:
+    def __init__(self, episode_ids: Iterable[int], *, seed: int = 0, episode_key=EPISODE_KEY,
+                 episodes_per_layout: int = 1) -> None:
+        if isinstance(episodes_per_layout, bool) or not isinstance(episodes_per_layout, int) or episodes_per_layout < 1:
+            raise ValueError(f"episodes_per_layout must be a positive int; got {episodes_per_layout!r}.")
         super().__init__(in_keys=[], out_keys=[episode_key])
         self._ids: Iterator[int] = iter(episode_ids)
         self.seed = int(seed)
+        self.episodes_per_layout = episodes_per_layout
         self.episode_key = episode_key
         self._surplus = 0
         self._current = -1
@@ -54,7 +61,7 @@ class EpisodeSeeder(Transform):
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
         self._current = self._next_id()
         if self._current >= 0:
-            self.parent.base_env.set_seed(self.seed + self._current)
+            self.parent.base_env.set_seed(self.seed + self._current // self.episodes_per_layout)
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

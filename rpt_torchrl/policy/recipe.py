@@ -29,6 +29,7 @@ def policy_env(
     image_size: int = 64,
     episode_ids: Iterable[int] | None = None,
     seed: int = 0,
+    episodes_per_layout: int = 1,
     end_after_success: int | None = 1,
     max_steps: int | None = None,
     env_options: Mapping[str, Any] | None = None,
@@ -48,6 +49,8 @@ def policy_env(
         cameras, image_size: rendering (the image size the encoder was trained on).
         episode_ids: ids of the episodes to run; episode ``i`` is seeded ``seed + i``
             (:class:`~rpt_torchrl.data.EpisodeSeeder`); ``None`` seeds the env once with ``seed``.
+        episodes_per_layout: consecutive ids that share a layout (``seed + i // episodes_per_layout``).
+            Defaults to ``1``.
         end_after_success: end episodes this many steps after success (``None``: never).
         max_steps: episode length (default: the task's).
         env_options: further :func:`~rpt_torchrl.envs.make_env` keyword options (such as
@@ -60,8 +63,8 @@ def policy_env(
         torch.Size([4, 8])
     """
     env = rendering_env(task, pixels=encoder is not None, cameras=cameras, image_size=image_size,
-                        episode_ids=episode_ids, seed=seed, end_after_success=end_after_success,
-                        max_steps=max_steps, env_options=env_options)
+                        episode_ids=episode_ids, seed=seed, episodes_per_layout=episodes_per_layout,
+                        end_after_success=end_after_success, max_steps=max_steps, env_options=env_options)
     for transform in policy_transforms(encoder, context_length=context_length, cameras=cameras,
                                        image_mean=image_mean, image_std=image_std):
         env.append_transform(transform)
@@ -71,8 +74,9 @@ def policy_env(
 
 
 def rendering_env(task: str, *, pixels: bool, cameras: Sequence[str] = CAMERAS, image_size: int = 64,
-                  episode_ids: Iterable[int] | None = None, seed: int = 0, end_after_success: int | None = 1,
-                  max_steps: int | None = None, env_options: Mapping[str, Any] | None = None) -> EnvBase:
+                  episode_ids: Iterable[int] | None = None, seed: int = 0, episodes_per_layout: int = 1,
+                  end_after_success: int | None = 1, max_steps: int | None = None,
+                  env_options: Mapping[str, Any] | None = None) -> EnvBase:
     """The env part of :func:`policy_env`: ``make_env`` (rendering ``cameras`` when ``pixels``) and
     the :class:`~rpt_torchrl.data.EpisodeSeeder`; the other arguments are :func:`policy_env`'s."""
     from rpt_torchrl.envs import make_env
@@ -81,7 +85,7 @@ def rendering_env(task: str, *, pixels: bool, cameras: Sequence[str] = CAMERAS, 
                    seed=seed if episode_ids is None else None, end_after_success=end_after_success,
                    max_steps=max_steps, **(env_options or {}))
     if episode_ids is not None:
-        env.append_transform(EpisodeSeeder(episode_ids, seed=seed))
+        env.append_transform(EpisodeSeeder(episode_ids, seed=seed, episodes_per_layout=episodes_per_layout))
     return env
 
 
