@@ -357,8 +357,8 @@ def _cmd_rl_finetune(args: argparse.Namespace) -> int:
               f"{entry['episodes']} episodes ended, success {rate}, return {ret}, "
               f"correction {entry['correction']:.3f} std"
               + (" (critic warm-up)" if entry["critic_only"] else "")
-              + (f", {entry['trained_steps']} steps of {entry['groups']['written_groups']} groups so far"
-                 if "groups" in entry else "")
+              + (f", trained on {entry['trained_steps']} steps (groups so far: {entry['groups']['written_groups']} "
+                 f"with signal, {entry['groups']['dropped_groups']} all alike)" if "groups" in entry else "")
               + f", {entry['steps_per_s']:.0f} steps/s", flush=True)
 
     summary = rl_finetune(args.policy, args.out, task=args.task, config=config, encoder=args.encoder,
