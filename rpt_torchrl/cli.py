@@ -637,8 +637,8 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
 
 
 _RL_FIELDS = ("frames_per_batch", "workers", "ppo_epochs", "minibatch_size", "lr", "gamma", "lmbda", "clip_epsilon",
-              "entropy_coeff", "critic_coeff", "grad_clip", "critic_warmup", "bound", "init_scale", "decay",
-              "max_steps", "advantage", "group_size", "seed")
+              "entropy_coeff", "critic_coeff", "grad_clip", "critic_warmup", "bound", "hold", "init_scale",
+              "decay", "max_steps", "advantage", "group_size", "seed")
 """The :class:`~rpt_torchrl.agents.rl_finetune.RLConfig` fields ``rl-finetune`` sets by their own names."""
 
 
@@ -661,6 +661,7 @@ def _rl_finetune_options(parser: argparse.ArgumentParser) -> None:
              "advantage": "gae: a critic's GAE; group: GRPO's group-relative success, group-size episodes a layout",
              "group_size": "episodes per layout with --advantage group",
              "bound": "largest correction per action dimension, in demonstration standard deviations",
+             "hold": "steps each sampled correction is held for (temporally correlated exploration; 1: none)",
              "init_scale": "initial standard deviation of the correction (before its tanh)",
              "decay": "the behaviour-cloned actor's temporal-ensemble exponent (ACT's m)",
              "max_steps": "episode length (default: the task's)", "seed": "seeds the networks and the sampling"}

@@ -8,12 +8,14 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from rpt_torchrl.agents.residual import (
+    AGE_KEY,
     BASE_ACTION_KEY,
     BASE_CHUNKS_KEY,
     BASE_FEATURES_KEY,
     BasePolicyTransform,
     ResidualAction,
     residual_actor,
+    deciding_steps,
     residual_transforms,
     value_network,
 )
@@ -37,7 +39,7 @@ def bc_run(tmp_path_factory):
     return run
 
 
-def _policy_env(bc_run, *, transforms: bool, max_steps: int = 12):
+def _policy_env(bc_run, *, transforms: bool, max_steps: int = 12, hold: int = 1):
     from rpt_torchrl.evaluate import policy_encoder
     from rpt_torchrl.policy import policy_env
     from rpt_torchrl.train.checkpoint import load_checkpoint
@@ -46,7 +48,7 @@ def _policy_env(bc_run, *, transforms: bool, max_steps: int = 12):
     actor, payload = load_actor(bc_run)
     vision, loaded, _ = policy_encoder(load_checkpoint(bc_run))
     cameras, context = actor_inputs(payload)
-    extra = (lambda: residual_transforms(actor, decay=0.01, bound=0.2)) if transforms else None
+    extra = (lambda: residual_transforms(actor, decay=0.01, bound=0.2, hold=hold)) if transforms else None
     env = policy_env("pick", encoder=vision, context_length=context, cameras=cameras, image_size=32,
                      image_mean=loaded["mean"], image_std=loaded["std"], episode_ids=range(4), seed=1_000_000,
                      max_steps=max_steps, transforms=extra)
@@ -83,6 +85,29 @@ def test_the_residual_env_at_zero_correction_is_the_behaviour_cloned_policy(bc_r
 
 
 @pytest.mark.slow
+def test_a_held_correction_is_executed_for_hold_steps_and_marks_the_steps_that_decide(bc_run):
+    env, actor = _policy_env(bc_run, transforms=True, hold=3)
+    check_env_specs(env)
+    env, actor = _policy_env(bc_run, transforms=True, hold=3)
+    norm = actor.net.tokenizer.action_norm
+    agent = residual_actor(actor.config.hidden_dim, norm.mean, norm.std, hidden=(16,))
+    with set_exploration_type(ExplorationType.RANDOM):
+        rl = env.rollout(7, agent, break_when_any_done=False)
+    executed = (rl["next", "context", "action"][:, -2] - rl[BASE_ACTION_KEY]) / norm.std
+    assert rl[AGE_KEY].tolist() == list(range(7))
+    # steps 0, 3, 6 execute the agent's own (sampled) action; 1-2 and 4-5 repeat theirs
+    for t in (0, 3, 6):
+        torch.testing.assert_close(executed[t], rl["action"][t])
+    for t, held in ((1, 0), (2, 0), (4, 3), (5, 3)):
+        torch.testing.assert_close(executed[t], rl["action"][held])
+        assert not torch.allclose(rl["action"][t], rl["action"][held])  # the agent's sample there was ignored
+    assert deciding_steps(rl, 3).tolist() == [True, False, False, True, False, False, True]
+    assert deciding_steps(rl, 1).all()
+    with pytest.raises(ValueError, match="hold must be a positive int"):
+        ResidualAction(torch.ones(8), hold=0)
+
+
+@pytest.mark.slow
 def test_batched_env_keeps_the_ensemble_of_envs_that_do_not_reset(bc_run):
     """On a batched env (the device path), a partial reset restarts the reset env's ensemble only."""
     from rpt_torchrl.evaluate import policy_encoder
@@ -96,7 +121,7 @@ def test_batched_env_keeps_the_ensemble_of_envs_that_do_not_reset(bc_run):
     env = batched_policy_env("pick", num_envs=2, episodes=8, seed=1_000_000, parallel=False, device="cpu",
                              encoder=vision, context_length=context, cameras=cameras, image_size=32,
                              image_mean=loaded["mean"], image_std=loaded["std"], max_steps=10,
-                             transforms=lambda: residual_transforms(actor))
+                             transforms=lambda: residual_transforms(actor, hold=4))
     check_env_specs(env)
     td = env.reset()
     for _ in range(3):
@@ -109,6 +134,7 @@ def test_batched_env_keeps_the_ensemble_of_envs_that_do_not_reset(bc_run):
     assert after[("base", "valid")][1].sum() == 4  # the other goes on with its history
     torch.testing.assert_close(after[BASE_CHUNKS_KEY][1], before[BASE_CHUNKS_KEY][1])
     torch.testing.assert_close(after[BASE_ACTION_KEY][1], before[BASE_ACTION_KEY][1])
+    assert after[AGE_KEY].tolist() == [0, 3]  # the held correction restarts with the episode only
 
 
 def test_networks_start_at_the_base_policy_and_read_their_keys():
@@ -146,6 +172,7 @@ def test_transforms_refuse_what_they_cannot_run():
     (dict(advantage="vtrace"), "advantage must be one of"),
     (dict(advantage="group", critic_warmup=1), "has no critic"),
     (dict(advantage="group", group_size=1), "group_size must be an int >= 2"),
+    (dict(hold=0), "hold must be a positive int"),
 ])
 def test_config_errors_name_the_field(bad, message):
     with pytest.raises(ValueError, match=message):
@@ -251,10 +278,11 @@ def test_rl_finetune_with_group_advantages_runs_groups_of_layouts_through_the_cl
     out = tmp_path / "grpo"
     assert main(["rl-finetune", "--policy", str(bc_run), "--task", "pick", "--out", str(out), "--steps", "60",
                  "--frames-per-batch", "30", "--minibatch-size", "10", "--workers", "1", "--max-steps", "5",
-                 "--hidden", "16", "--advantage", "group", "--group-size", "2", "--quiet"]) == 0
+                 "--hidden", "16", "--advantage", "group", "--group-size", "2", "--hold", "2", "--quiet"]) == 0
     payload = load_checkpoint(out)
     assert set(payload["model"]) == {"policy"}  # no critic
     assert payload["rl"]["config"]["advantage"] == "group" and payload["rl"]["config"]["critic_warmup"] == 0
+    assert payload["rl"]["config"]["hold"] == 2
     history = json.loads((out / "progress.json").read_text())
     assert [h["critic_only"] for h in history] == [False, False]
     # 5-step episodes: 6 end per iteration, 3 groups; the tiny actor never succeeds, so every group

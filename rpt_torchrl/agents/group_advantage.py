@@ -87,7 +87,8 @@ class GroupRelativeAdvantage:
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase | None:
         if batch.ndim != 2:
-            raise ValueError(f"GroupRelativeAdvantage takes a collector batch [workers, T]; got shape {tuple(batch.shape)}.")
+            raise ValueError("GroupRelativeAdvantage takes a collector batch [workers, T]; "
+                             f"got shape {tuple(batch.shape)}.")
         ids = batch.get(self.episode_key).reshape(batch.shape)
         done = batch.get(self.done_key).reshape(batch.shape)
         completed = []

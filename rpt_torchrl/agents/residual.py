@@ -47,6 +47,12 @@ BASE_CHUNKS_KEY: NestedKey = ("base", "chunks")
 """Its recent chunks ``[*B, H, H, action_dim]``, the ensemble's state (it travels with the env step)."""
 BASE_VALID_KEY: NestedKey = ("base", "valid")
 """Which of them belong to the current episode, bool ``[*B, H]``."""
+HELD_KEY: NestedKey = ("residual", "held")
+"""The correction executed at the previous step ``[*B, action_dim]`` (held, with ``hold > 1``)."""
+AGE_KEY: NestedKey = ("residual", "age")
+"""Steps since the episode began ``[*B]``, int64: the agent's action decides where ``age % hold == 0``."""
+EXECUTED_KEY: NestedKey = ("residual", "executed")
+"""The correction this step executes, written by the inverse pass for the step's own bookkeeping."""
 
 
 class ChunkAndFeatures(TensorDictModuleBase):
@@ -174,21 +180,45 @@ class ResidualAction(Transform):
     tensordict (TorchRL's ``inv`` copies), so the collected data keeps the agent's own action,
     whose log-probability PPO needs, while ``SensorimotorContext`` records what was executed.
 
+    With ``hold > 1`` the correction is temporally correlated: the agent's action is taken at the
+    episode's steps ``0, hold, 2·hold, …`` and executed until the next of them (its action at the
+    other steps is ignored). Why: joint-target noise drawn afresh every step is largely averaged
+    away by the controller, so it hardly changes outcomes unless it is large enough to break
+    grasps, while a held offset moves the arm. The observation carries the held correction
+    (``("residual", "held")``) and the episode's step (``("residual", "age")``), so the transform
+    is stateless under ``ParallelEnv`` and the learner knows which steps decided.
+
     Args:
         std: the per-dimension action scale ``[action_dim]``.
 
     Keyword Args:
         bound: the largest correction per dimension, in standard deviations. Defaults to ``0.2``.
+        hold: steps each correction is executed for. Defaults to ``1``: a new one every step.
         base_key: the base action. Defaults to ``("base", "action")``.
         action_key: the agent's action. Defaults to ``"action"``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> hold = ResidualAction(torch.ones(2), bound=1.0, hold=2)
+        >>> td = TensorDict({"action": torch.tensor([0.5, -0.5]), ("base", "action"): torch.zeros(2),
+        ...                  ("residual", "held"): torch.tensor([0.1, 0.1]), ("residual", "age"): torch.tensor(1)}, [])
+        >>> hold.inv(td)["action"].tolist()  # step 1 of a hold of 2 executes the held correction
+        [0.10000000149011612, 0.10000000149011612]
+        >>> td["residual", "age"] = torch.tensor(2)
+        >>> hold.inv(td)["action"].tolist()  # step 2 takes the agent's action
+        [0.5, -0.5]
     """
 
-    def __init__(self, std: torch.Tensor, *, bound: float = 0.2, base_key: NestedKey = BASE_ACTION_KEY,
-                 action_key: NestedKey = ACTION_KEY) -> None:
+    def __init__(self, std: torch.Tensor, *, bound: float = 0.2, hold: int = 1,
+                 base_key: NestedKey = BASE_ACTION_KEY, action_key: NestedKey = ACTION_KEY) -> None:
         if not bound > 0:
             raise ValueError(f"bound must be > 0 (the largest correction, in action standard deviations); got {bound}.")
-        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key, base_key], out_keys_inv=[action_key])
-        self.bound, self.base_key, self.action_key = float(bound), base_key, action_key
+        if isinstance(hold, bool) or not isinstance(hold, int) or hold < 1:
+            raise ValueError(f"hold must be a positive int (steps a correction is executed for); got {hold!r}.")
+        state = [HELD_KEY, AGE_KEY] if hold > 1 else []
+        super().__init__(in_keys=state, out_keys=state, in_keys_inv=[action_key, base_key, *state],
+                         out_keys_inv=[action_key])
+        self.bound, self.hold, self.base_key, self.action_key = float(bound), hold, base_key, action_key
         self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32).detach().clone())
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -198,7 +228,42 @@ class ResidualAction(Transform):
             raise KeyError(f"ResidualAction reads {self.base_key!r}, which the input lacks: append "
                            "BasePolicyTransform before ResidualAction, and step from the env's last output.")
         residual = residual.clamp(-self.bound, self.bound)
+        if self.hold > 1:
+            decides = (tensordict.get(AGE_KEY) % self.hold == 0).unsqueeze(-1)
+            residual = torch.where(decides, residual, tensordict.get(HELD_KEY))
+            tensordict.set(EXECUTED_KEY, residual)
         return tensordict.set(self.action_key, base + residual * self.std.to(base.device))
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if self.hold == 1:
+            return tensordict_reset
+        lead = tensordict_reset.batch_size
+        held = torch.zeros(*lead, self.std.numel(), device=self.std.device)
+        age = torch.zeros(lead, dtype=torch.int64, device=self.std.device)
+        reset = _get_reset(self.parent.reset_keys[0], tensordict) if tensordict is not None else None
+        if reset is not None and not reset.all() and AGE_KEY in tensordict.keys(True):
+            # Envs that go on keep their correction and their step count.
+            keep = ~reset.reshape(lead)
+            held = torch.where(keep.unsqueeze(-1), tensordict.get(HELD_KEY), held)
+            age = torch.where(keep, tensordict.get(AGE_KEY), age)
+        return tensordict_reset.set(HELD_KEY, held).set(AGE_KEY, age)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.hold == 1:
+            return next_tensordict
+        next_tensordict.set(HELD_KEY, tensordict.get(EXECUTED_KEY))
+        return next_tensordict.set(AGE_KEY, tensordict.get(AGE_KEY) + 1)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if self.hold > 1:
+            lead, device = observation_spec.shape, observation_spec.device
+            observation_spec[HELD_KEY] = Bounded(low=-self.bound, high=self.bound, shape=(*lead, self.std.numel()),
+                                                 device=device)
+            observation_spec[AGE_KEY] = Unbounded(shape=lead, dtype=torch.int64, device=device)
+        return observation_spec
 
     def transform_action_spec(self, action_spec: Composite) -> Composite:
         spec = action_spec[self.action_key] if isinstance(action_spec, Composite) else action_spec
@@ -360,8 +425,17 @@ def value_network(feature_dim: int, action_mean: torch.Tensor, action_std: torch
                          in_keys=[BASE_FEATURES_KEY, BASE_ACTION_KEY])
 
 
-def residual_transforms(actor: ActionChunkActor, *, decay: float = 0.01, bound: float = 0.2) -> list[Transform]:
+def residual_transforms(actor: ActionChunkActor, *, decay: float = 0.01, bound: float = 0.2,
+                        hold: int = 1) -> list[Transform]:
     """The transforms that turn a :func:`~rpt_torchrl.policy.policy_env` into the residual agent's env,
     in their order: :class:`BasePolicyTransform`, :class:`ResidualAction`, :class:`SuccessReward`."""
     std = actor.net.tokenizer.action_norm.std
-    return [BasePolicyTransform(actor, decay=decay), ResidualAction(std, bound=bound), SuccessReward()]
+    return [BasePolicyTransform(actor, decay=decay), ResidualAction(std, bound=bound, hold=hold), SuccessReward()]
+
+
+def deciding_steps(data: TensorDictBase, hold: int) -> torch.Tensor:
+    """Which steps' actions were executed (:class:`ResidualAction`'s ``hold``): bool ``data.shape``.
+    The others' actions were ignored by the env, so they carry no policy gradient."""
+    if hold == 1:
+        return torch.ones(data.shape, dtype=torch.bool, device=data.device)
+    return data.get(AGE_KEY).reshape(data.shape) % hold == 0

@@ -42,7 +42,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType
 
 from rpt_torchrl.agents.group_advantage import GroupRelativeAdvantage
-from rpt_torchrl.agents.residual import residual_actor, residual_transforms, value_network
+from rpt_torchrl.agents.residual import deciding_steps, residual_actor, residual_transforms, value_network
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.keys import EPISODE_KEY, SUCCESS_KEY
 
@@ -74,6 +74,9 @@ class RLConfig:
         critic_warmup: iterations that train the critic alone, before the policy moves
             (``None``: 1 with ``"gae"``, 0 with ``"group"``, which has no critic).
         bound: the largest correction per action dimension, in demonstration standard deviations.
+        hold: steps each sampled correction is executed for (temporally correlated exploration,
+            :class:`~rpt_torchrl.agents.residual.ResidualAction`); only the steps that sample one
+            are trained on.
         init_scale: the correction's initial (pre-tanh) standard deviation.
         hidden: hidden widths of the residual and value MLPs.
         decay: the base actor's temporal-ensemble exponent (as ``evaluate --temporal-ensemble``).
@@ -107,6 +110,7 @@ class RLConfig:
     grad_clip: float = 0.5
     critic_warmup: int | None = None
     bound: float = 0.2
+    hold: int = 1
     init_scale: float = 0.5
     hidden: tuple[int, ...] = (256, 256)
     decay: float = 0.01
@@ -123,6 +127,8 @@ class RLConfig:
         if self.advantage == "group" and self.critic_warmup:
             raise ValueError(f"critic_warmup={self.critic_warmup}, but advantage='group' has no critic: "
                              "leave critic_warmup unset (or 0).")
+        if isinstance(self.hold, bool) or not isinstance(self.hold, int) or self.hold < 1:
+            raise ValueError(f"hold must be a positive int (steps a correction is executed for); got {self.hold!r}.")
         if isinstance(self.group_size, bool) or not isinstance(self.group_size, int) or self.group_size < 2:
             raise ValueError(f"group_size must be an int >= 2 (episodes per layout); got {self.group_size!r}.")
         for name in ("total_frames", "frames_per_batch", "workers", "ppo_epochs", "minibatch_size"):
@@ -208,7 +214,8 @@ def load_rl_policy(payload: dict[str, Any], *, replan_interval: int | None = Non
     config = RLConfig(**{**rl["config"], "hidden": tuple(rl["config"]["hidden"])})
     policy, _ = agent_networks(actor, config)
     policy.load_state_dict(payload["model"]["policy"])
-    transforms = functools.partial(residual_transforms, actor, decay=config.decay, bound=config.bound)
+    transforms = functools.partial(residual_transforms, actor, decay=config.decay, bound=config.bound,
+                                   hold=config.hold)
     fields = {**{k: v for k, v in base.items() if k != "run"}, "rl": {**rl, "base_run": base["run"]}}
     return actor, policy.eval(), transforms, fields
 
@@ -323,7 +330,9 @@ def rl_finetune(
         task, num_envs=config.workers, episodes=SEEDS_PER_START, seed=seed, parallel=config.workers > 1,
         encoder=vision, context_length=context_length, cameras=cameras, image_size=image_size,
         image_mean=loaded["mean"], image_std=loaded["std"], max_steps=config.max_steps,
-        episodes_per_layout=config.group_size if grouped else 1, transforms=functools.partial(residual_transforms, actor, decay=config.decay, bound=config.bound))
+        episodes_per_layout=config.group_size if grouped else 1,
+        transforms=functools.partial(residual_transforms, actor, decay=config.decay, bound=config.bound,
+                                     hold=config.hold))
     record["seed_ranges"].append([seed, seed])
     collector = Collector(env, policy, frames_per_batch=config.frames_per_batch,
                           total_frames=config.frames_per_batch * (config.iterations - iteration["index"]),
@@ -337,6 +346,8 @@ def rl_finetune(
             episodes = _finished_episodes(data, running_return)
             with torch.no_grad():
                 trained = advantage(data) if grouped else advantage(data).reshape(-1)
+            if trained is not None:  # advantages come from whole episodes; gradients from the steps that decided
+                trained = trained[deciding_steps(trained, config.hold)]
             order.clear()
             record["frames"] += data.numel()
             record["seed_ranges"][-1][1] = seed + int(data.get(EPISODE_KEY).max())
