@@ -8,15 +8,17 @@ TorchRL's pieces throughout: a :class:`~torchrl.collectors.Collector` over a ``P
 advantages (``advantage``): ``"gae"``, :class:`~torchrl.objectives.value.GAE` on a
 ``ValueOperator`` critic, or ``"group"``, GRPO's group-relative advantage
 (:class:`~rpt_torchrl.agents.group_advantage.GroupRelativeAdvantage`, TorchRL's ``MCAdvantage``):
-``group_size`` episodes per layout, each episode's success against its group's, no critic. The optimisation runs on the project's
-one training loop (:class:`~rpt_torchrl.train.loop.Trainer`: one "epoch" of it is one PPO
-iteration's updates), so a run checkpoints atomically after every iteration and resumes exactly
+``group_size`` episodes per layout, each episode's success against its group's, no critic. The
+optimisation runs on the project's one training loop (:class:`~rpt_torchrl.train.loop.Trainer`:
+one "epoch" of it is one PPO iteration's updates), so a run checkpoints atomically after every iteration and resumes exactly
 where it stopped (``resume=True``), random states included.
 
 Each iteration collects ``frames_per_batch`` env steps with the sampling policy, computes GAE with
 the current critic (or takes the steps of the layout groups this batch completed, with their
-group-relative advantages: an iteration that completes none makes no update), then makes
-``updates_per_iteration`` minibatch updates (``ppo_epochs`` passes of ``frames_per_batch`` steps). The first
+group-relative advantages: an iteration that completes none makes no update), keeps the steps
+whose action was executed (all of them unless ``hold > 1``), then makes ``updates_per_iteration``
+minibatch updates on them (``ppo_epochs`` passes' worth of ``frames_per_batch`` steps: over the
+fewer steps that group advantages or ``hold`` leave, that is more passes). The first
 ``critic_warmup`` iterations train the critic alone (the policy stays the behaviour-cloned one
 while the critic learns what its states are worth). Progress per iteration: the success rate and
 the return of the episodes that ended in it, the env steps so far, steps per second.
