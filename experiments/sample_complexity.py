@@ -4,7 +4,8 @@ For each demo count N, each arm and each training seed: fine-tune on the first N
 of ``--task`` and evaluate on ``--eval-episodes`` unseen layouts, the same layouts for every arm
 and seed. Arms: ``rpt`` (the ``--base`` pipeline's pre-training), ``scratch`` (the same trunk
 untrained), and TorchRL's ``act`` and ``diffusion`` on the same frozen latents and state
-(:mod:`rpt_torchrl.peers`, at their defaults, which ``experiments/peer_search.py`` chose). Fewer
+(:mod:`rpt_torchrl.peers`, at their defaults, which ``experiments/peer_search.py`` chose; the
+diffusion arm sampled as ``--diffusion-config`` says). Fewer
 demonstrations get proportionally more epochs (:func:`grid.scaled_epochs`), so every point has
 the same gradient steps. A task the base run did not collect (stack) is collected and encoded
 with the base run's encoder first. The table pools each point's seeds (two-level bootstrap
@@ -12,7 +13,8 @@ intervals) and gives every arm's difference to RPT with a paired interval (``com
 
     python experiments/sample_complexity.py --base runs/small --task pick --demos 10 25 50 100
     python experiments/sample_complexity.py --base runs/small --task pick --demos 25 50 100 \\
-        --arms rpt scratch act diffusion --seeds 0 1 2 --eval-episodes 70
+        --arms rpt scratch act diffusion --seeds 0 1 2 --eval-episodes 70 \\
+        --diffusion-config sampler=ddim inference_steps=10
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ def main() -> None:
     parser.add_argument("--arms", "--inits", dest="arms", nargs="+", default=["rpt", "scratch"], choices=ARMS,
                         help="the arms to train (--inits: the earlier name)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds per point")
+    parser.add_argument("--diffusion-config", nargs="*", default=[], metavar="NAME=VALUE",
+                        help="DiffusionConfig fields for the diffusion arm (its `finetune --config`), e.g. "
+                             "sampler=ddim inference_steps=10: the default 100-step chain at every query costs "
+                             "~10x the other arms' evaluation on CPU (results/diffusion_sampler/)")
     args = parser.parse_args()
     paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
@@ -45,7 +51,8 @@ def main() -> None:
     prep = grid.task_data_job(paths, args.task, episodes=max(args.demos) + max(2, max(args.demos) // 10))
     grid.run_jobs([prep], parallel=1, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
     data = [paths["encoded"] / args.task]
-    scratch_config = grid.trunk_overrides(paths["pretrain"])
+    arm_config = {"rpt": (), "scratch": grid.trunk_overrides(paths["pretrain"]), "act": (),
+                  "diffusion": tuple(args.diffusion_config)}
     points = results / "points"  # finished points, committed: a later session does not train them again
     jobs, runs = [], {}
     # seed-major order: a stopped run has every point at its first seeds before any at the last
@@ -61,7 +68,7 @@ def main() -> None:
                     data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run, task=args.task,
                     episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes, seed=seed,
                     method=arm if arm in ("act", "diffusion") else "rpt",
-                    config=scratch_config if arm == "scratch" else (), **grid.policy_settings(args))))
+                    config=arm_config[arm], **grid.policy_settings(args))))
                 runs.setdefault((arm, demos), []).append(run)
     grid.run_point_jobs(jobs, {job.name: work / job.name for job in jobs}, points, args, log_dir=work / "logs")
     if args.dry_run:
@@ -75,7 +82,8 @@ def main() -> None:
         arms=args.arms, xs=args.demos, reference=args.arms[0], argv=argv, machine=machine_description(),
         commands=[step.command for job in [prep, *jobs] for step in job.steps],
         notes=f"Training seeds {', '.join(map(str, args.seeds))}; fine-tuning epochs scaled to equal gradient steps "
-              f"({args.epochs} at {max(args.demos)} demos); evaluation seeds 1000000.. (unseen layouts).")
+              f"({args.epochs} at {max(args.demos)} demos); evaluation seeds 1000000.. (unseen layouts)."
+              + (f" Diffusion arm: {' '.join(args.diffusion_config)}." if args.diffusion_config else ""))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=args.arms,
                             xlabel="fine-tuning demonstrations", title=f"{args.task}: success vs demonstrations")
     print((results / "table.md").read_text())
