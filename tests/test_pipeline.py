@@ -112,6 +112,13 @@ def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
     assert [(r["arm"], r["seeds"], r["episodes"]) for r in table["rows"]] == [("rpt", 2, 4), ("act", 2, 4)]
     assert table["differences"][0]["arms"] == "rpt - act" and len(table["differences"][0]["ci95"]) == 2
     assert json.loads((work / "act_2_seed1" / "eval" / "results.json").read_text())["method"] == "act"
+    # --diffusion-config reaches the diffusion arm's fine-tuning alone
+    planned = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "act", "diffusion",
+                          "--diffusion-config", "sampler=ddim", "inference_steps=5", "--dry-run")["stdout"]
+    finetunes = {line.split("] ")[1].split(":")[0]: line for line in planned.splitlines()
+                 if "rpt-torchrl finetune" in line}
+    assert "--config sampler=ddim inference_steps=5" in finetunes["diffusion_2"]
+    assert "--config" not in finetunes.get("act_2", "")  # act_2 is finished: not planned at all
 
 
 @pytest.mark.slow
@@ -429,3 +436,26 @@ def test_rl_finetune_experiment_on_the_tiny_run(tiny_run, tmp_path):
     commands = [line for line in ran["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl" in line]
     assert [line.split("rpt-torchrl ")[1].split()[0] for line in commands] == ["rl-finetune", "evaluate"]
     assert (variant / "work" / "pick" / "rpt" / "finetune").is_symlink()
+
+
+@pytest.mark.slow
+def test_self_imitation_experiment_on_the_tiny_run(tiny_run, tmp_path):
+    # the tiny run's actors never succeed: --rollout-failures keeps their episodes, so the wiring runs
+    ran = _experiment("rl_finetune.py", tiny_run, tmp_path, "--demos", "2", "--workers", "1", "--arms", "rpt",
+                      "--algorithm", "self-imitation", "--rollouts", "2", "--rollout-failures")
+    commands = [line.split("rpt-torchrl ")[1].split()[0] for line in ran["stdout"].splitlines()
+                if line.startswith("[") and "rpt-torchrl" in line]
+    assert commands == ["finetune", "evaluate", "collect", "encode", "finetune", "evaluate"]
+    table = json.loads((ran["results"] / "pick" / "table.json").read_text())
+    assert [(r["arm"], r["stage"], r["episodes"]) for r in table["rows"]] == [("rpt", "before", 2), ("rpt", "after", 2)]
+    assert [d["arms"] for d in table["differences"]] == ["rpt: after self-imitation - before"]
+    [cost] = table["costs"]
+    assert cost["kept"] == 2 and cost["attempts"] >= 2 and cost["env_steps"] > 0 and cost["wall_s"] > 0
+    from rpt_torchrl.train.checkpoint import load_checkpoint
+
+    work = ran["work"] / "pick" / "rpt"
+    again = load_checkpoint(work / "imitation" / "finetune")
+    assert len(again["demos"]["train"]) == 4  # both rollouts, then the same two demonstrations
+    assert [pathlib.Path(p).name for p in again["data"]["paths"]] == ["rollouts_encoded", "pick"]
+    assert {p.name for p in (ran["results"] / "pick" / "points" / "rpt").iterdir()} == {
+        "before.json", "after.json", "bc_summary.json", "rollouts.json", "imitation_summary.json"}
