@@ -6,8 +6,13 @@ untrained), on ``--task``:
 1. behaviour cloning on the first ``--demos`` demonstrations, the sample-complexity grid's command
    (its run is linked as ``<arm>/finetune``, not trained again, when ``--bc-from`` holds it);
 2. evaluation of the BC actor on ``--eval-episodes`` unseen layouts (*before*), temporal ensembling;
-3. ``rpt-torchrl rl-finetune`` for ``--steps`` env steps (PPO on a bounded residual, success reward);
-4. evaluation of the RL run on the same layouts (*after*).
+3. ``--algorithm ppo``: ``rpt-torchrl rl-finetune`` for ``--steps`` env steps (PPO on a bounded
+   residual, success reward); ``--algorithm self-imitation``: ``rpt-torchrl collect --policy`` keeps
+   ``--rollouts`` successful episodes of the BC actor on new layouts (seeds from 2 000 000), they are
+   encoded with the base run's encoder, and the arm is behaviour-cloned again, from the same
+   initialisation, on them plus the same demonstrations, with the BC actor's gradient steps
+   (success-filtered self-imitation);
+4. evaluation of the result on the same layouts (*after*).
 
 The table gives before and after per arm, after − before on the shared layouts (paired bootstrap,
 Newcombe beside it), RPT − scratch after RL, and what RL cost: env steps, wall time, steps per
@@ -15,11 +20,14 @@ second. The per-iteration success of the training episodes goes to ``progress.pn
 
     python experiments/rl_finetune.py --base runs/small --task pick --demos 100 --steps 15000 \\
         --bc-from runs/experiments/sample_complexity/pick
+    python experiments/rl_finetune.py --base runs/small --task pick --demos 100 --algorithm self-imitation \\
+        --rollouts 100 --work runs/experiments/self_imitation --results results/rl_finetune/self_imitation
 """
 
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import shlex
 import sys
@@ -30,10 +38,15 @@ import compare  # noqa: E402
 import grid  # noqa: E402
 
 ARMS = ("rpt", "scratch")
-POINT_FILES = {"before.json": "before/results.json", "after.json": "after/results.json",
-               "bc_summary.json": "finetune/summary.json", "rl_summary.json": "rl/summary.json",
-               "progress.json": "rl/progress.json"}
-"""What a finished arm keeps in the repository (``results/rl_finetune/<task>/points/<arm>/``)."""
+ALGORITHMS = ("ppo", "self-imitation")
+POINT_FILES = {"ppo": {"before.json": "before/results.json", "after.json": "after/results.json",
+                       "bc_summary.json": "finetune/summary.json", "rl_summary.json": "rl/summary.json",
+                       "progress.json": "rl/progress.json"},
+               "self-imitation": {"before.json": "before/results.json", "after.json": "after/results.json",
+                                  "bc_summary.json": "finetune/summary.json",
+                                  "rollouts.json": "rollouts/meta.json",
+                                  "imitation_summary.json": "imitation/finetune/summary.json"}}
+"""What a finished arm keeps in the repository (``results/rl_finetune/<task>/points/<arm>/``), per algorithm."""
 
 
 def evaluate_step(policy: pathlib.Path, out: pathlib.Path, *, task: str, episodes: int, workers: int,
@@ -53,6 +66,29 @@ def rl_step(run: pathlib.Path, *, task: str, steps: int, workers: int, extra: li
     return grid.Step(argv, run / "rl" / "summary.json")
 
 
+def self_imitation_steps(run: pathlib.Path, paths: dict[str, pathlib.Path], *, task: str, rollouts: int,
+                         decay: float, keep_failures: bool = False, **finetune: object) -> list[grid.Step]:
+    """Collect ``rollouts`` successful episodes of ``run/finetune`` on RL's training layouts, encode
+    them with the base run's encoder, behaviour-clone again on them and the demonstrations
+    (``finetune``: :func:`grid.finetune_steps`'s options, ``episodes`` the demonstrations)."""
+    from rpt_torchrl.agents.rl_finetune import RL_SEED
+
+    collect = ["rpt-torchrl", "collect", "--task", task, "--policy", str(run / "finetune"), "--episodes",
+               str(rollouts), "--seed", str(RL_SEED), "--decay", str(decay), "--out", str(run / "rollouts"), "--quiet"]
+    if keep_failures:
+        collect.append("--keep-failures")
+    encode = ["rpt-torchrl", "encode", "--data", str(run / "rollouts"), "--encoder", str(paths["encoder"]),
+              "--out", str(run / "rollouts_encoded"), "--quiet"]
+    demos, epochs = finetune.pop("episodes"), finetune.pop("epochs")
+    # the rollouts first: finetune's "first N episodes" are then all of them and the first demonstrations;
+    # the BC actor's gradient steps (fewer epochs over more episodes), so a gain is the data's, not more training
+    again = grid.finetune_steps(data=[run / "rollouts_encoded", paths["encoded"] / task], run=run / "imitation",
+                                task=task, episodes=rollouts + demos, eval_episodes=0,
+                                epochs=math.ceil(epochs * demos / (demos + rollouts)), **finetune)
+    return [grid.Step(collect, run / "rollouts" / "meta.json", min_episodes=rollouts),
+            grid.Step(encode, run / "rollouts_encoded" / "meta.json", min_episodes=rollouts), *again]
+
+
 def main() -> None:
     parser = grid.experiment_parser(__doc__, name="rl_finetune")
     parser.add_argument("--demos", type=int, default=100, help="behaviour-cloning demonstrations")
@@ -63,6 +99,14 @@ def main() -> None:
                         help="a sample-complexity work directory whose <arm>_<demos>/finetune runs are this "
                              "experiment's BC actors (the same command: linked, not trained again)")
     parser.add_argument("--rl-args", default="", help="more rl-finetune flags, one string: '--critic-warmup 2'")
+    parser.add_argument("--algorithm", default="ppo", choices=ALGORITHMS,
+                        help="ppo: rl-finetune's residual PPO; self-imitation: behaviour cloning again on the "
+                             "actor's own successful episodes")
+    parser.add_argument("--rollouts", type=int, default=100,
+                        help="self-imitation: successful episodes of the BC actor to add to its demonstrations")
+    parser.add_argument("--rollout-failures", action="store_true",
+                        help="self-imitation: keep failed rollouts too (plain BC on its own episodes; a wiring check "
+                             "for actors that never succeed)")
     parser.set_defaults(eval_episodes=200)  # the issue's 200 episodes before and after
     args = parser.parse_args()
     paths = grid.resolve_defaults(args)
@@ -76,19 +120,25 @@ def main() -> None:
         if source is not None and (source / "checkpoint.pt").exists() and not (run / "finetune").exists():
             run.mkdir(parents=True, exist_ok=True)  # linked before restoring: a restored summary would block it
             (run / "finetune").symlink_to(source.resolve(), target_is_directory=True)
-        grid.restore_point(run, points, files=POINT_FILES)
-        bc = grid.finetune_steps(data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run,
-                                 task=args.task, episodes=args.demos, epochs=args.epochs, eval_episodes=0,
-                                 config=grid.trunk_overrides(paths["pretrain"]) if arm == "scratch" else (),
-                                 **grid.policy_settings(args))
+        grid.restore_point(run, points, files=POINT_FILES[args.algorithm])
+        arm_settings = dict(init=paths["pretrain"] if arm == "rpt" else "scratch", task=args.task,
+                            epochs=args.epochs, config=grid.trunk_overrides(paths["pretrain"]) if arm == "scratch"
+                            else (), **grid.policy_settings(args))
+        bc = grid.finetune_steps(run=run, episodes=args.demos, eval_episodes=0, data=data, **arm_settings)
         settings = dict(task=args.task, episodes=args.eval_episodes, workers=args.workers,
                         temporal_ensemble=args.temporal_ensemble)
-        jobs.append(grid.Job(arm, [*bc, evaluate_step(run / "finetune", run / "before", **settings),
-                                   rl_step(run, task=args.task, steps=args.steps, workers=args.workers,
-                                           extra=shlex.split(args.rl_args)),
-                                   evaluate_step(run / "rl", run / "after", **{**settings, "temporal_ensemble": None})]))
+        if args.algorithm == "ppo":
+            improve = [rl_step(run, task=args.task, steps=args.steps, workers=args.workers,
+                               extra=shlex.split(args.rl_args)),
+                       evaluate_step(run / "rl", run / "after", **{**settings, "temporal_ensemble": None})]
+        else:
+            improve = [*self_imitation_steps(run, paths, rollouts=args.rollouts, episodes=args.demos,
+                                             decay=args.temporal_ensemble or 0.01,
+                                             keep_failures=args.rollout_failures, **arm_settings),
+                       evaluate_step(run / "imitation" / "finetune", run / "after", **settings)]
+        jobs.append(grid.Job(arm, [*bc, evaluate_step(run / "finetune", run / "before", **settings), *improve]))
     grid.run_point_jobs(jobs, {job.name: work / job.name for job in jobs}, points, args, log_dir=work / "logs",
-                        files=POINT_FILES)
+                        files=POINT_FILES[args.algorithm])
     if args.dry_run:
         return
     write_table(results, work, args, jobs)
@@ -99,6 +149,7 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
     from rpt_torchrl.pipeline import machine_description
 
     flags, rows, diffs, costs = {}, [], [], []
+    method = "RL" if args.algorithm == "ppo" else "self-imitation"
     for arm in args.arms:
         for stage in ("before", "after"):
             found = compare.outcomes([work / arm / stage / "results.json"])
@@ -106,27 +157,18 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
                 flags[arm, stage] = found
                 rows.append({"arm": arm, "stage": stage, **compare.summarize(found)})
         if (arm, "before") in flags and (arm, "after") in flags:
-            diffs.append({"arms": f"{arm}: after RL - before", **compare.difference(flags[arm, "after"],
-                                                                                    flags[arm, "before"])})
-        progress = work / arm / "rl" / "progress.json"
-        if progress.exists():
-            history = json.loads(progress.read_text())
-            wall = sum(h["collect_s"] + h.get("update_s", 0.0) for h in history)
-            costs.append({"arm": arm, "iterations": len(history), "env_steps": history[-1]["frames"] if history else 0,
-                          "wall_s": round(wall, 1), "collect_s": round(sum(h["collect_s"] for h in history), 1),
-                          "steps_per_s": round(history[-1]["frames"] / max(wall, 1e-9), 1) if history else 0,
-                          "train_success": [h["success_rate"] for h in history],
-                          "correction": [h.get("correction") for h in history]})
-    if ("rpt", "after") in flags and ("scratch", "after") in flags:
-        diffs.append({"arms": "after RL: rpt - scratch", **compare.difference(flags["rpt", "after"],
-                                                                               flags["scratch", "after"])})
-    if ("rpt", "before") in flags and ("scratch", "before") in flags:
-        diffs.append({"arms": "before RL: rpt - scratch", **compare.difference(flags["rpt", "before"],
-                                                                                flags["scratch", "before"])})
+            diffs.append({"arms": f"{arm}: after {method} - before",
+                          **compare.difference(flags[arm, "after"], flags[arm, "before"])})
+        costs += [c for c in [(ppo_cost if args.algorithm == "ppo" else rollout_cost)(arm, work / arm)] if c]
+    for stage in ("after", "before"):
+        if ("rpt", stage) in flags and ("scratch", stage) in flags:
+            diffs.append({"arms": f"{stage} {method}: rpt - scratch",
+                          **compare.difference(flags["rpt", stage], flags["scratch", stage])})
     argv = grid.script_argv()
-    lines = [f"# RL fine-tuning on {args.task}: behaviour cloning ({args.demos} demos) before and after "
-             f"{args.steps} env steps of residual PPO", "", f"`{shlex.join(argv)}`", "",
-             f"Machine: {machine_description()}.", "",
+    what = (f"{args.steps} env steps of residual PPO" if args.algorithm == "ppo" else
+            f"self-imitation on {args.rollouts} of its own successful episodes")
+    lines = [f"# RL fine-tuning on {args.task}: behaviour cloning ({args.demos} demos) before and after {what}", "",
+             f"`{shlex.join(argv)}`", "", f"Machine: {machine_description()}.", "",
              "| arm | stage | success | rate | 95% CI (Wilson) |", "| --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['arm']} | {r['stage']} | {r['successes']}/{r['episodes']} | {r['rate']:.1%} | "
@@ -139,7 +181,7 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
             (low, high), (n_low, n_high) = d["ci95"], d["newcombe_ci95"]
             lines.append(f"| {d['arms']} | {100 * d['difference']:+.1f} | {100 * low:+.1f} to {100 * high:+.1f} | "
                          f"{100 * n_low:+.1f} to {100 * n_high:+.1f} | {'**yes**' if d['established'] else 'no'} |")
-    if costs:
+    if costs and args.algorithm == "ppo":
         lines += ["", "| arm | RL iterations | env steps | wall time | steps/s | training episodes' success per "
                   "iteration (%) | mean correction per iteration (demo std) |", "| --- | --- | --- | --- | --- | --- | --- |"]
         for c in costs:
@@ -147,14 +189,46 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
             drift = " ".join("–" if d is None else f"{d:.3f}" for d in c["correction"])  # older runs lack it
             lines.append(f"| {c['arm']} | {c['iterations']} | {c['env_steps']} | {c['wall_s'] / 60:.1f} min | "
                          f"{c['steps_per_s']} | {trace} | {drift} |")
+    elif costs:
+        lines += ["", "| arm | rollout episodes | kept (successes) | rollout success | env steps | collection wall "
+                  "time | steps/s |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for c in costs:
+            lines.append(f"| {c['arm']} | {c['attempts']} | {c['kept']} | {c['success_rate']:.1%} | {c['env_steps']} | "
+                         f"{c['wall_s'] / 60:.1f} min | {c['steps_per_s']} |")
     missing = [f"{arm} {stage}" for arm in args.arms for stage in ("before", "after") if (arm, stage) not in flags]
     table = {"command": shlex.join(argv), "machine": machine_description(), "rows": rows, "differences": diffs,
              "costs": costs, "not_measured": missing}
     grid.write_table_files(results, lines, table, missing=missing,
                            notes=f"Evaluation seeds {grid.EVAL_SEED}..{grid.EVAL_SEED + args.eval_episodes - 1} for "
-                                 "both stages (unseen; RL practised on layouts from seed 2 000 000, which evaluate "
-                                 "refuses). Training seed 0.",
+                                 f"both stages (unseen; {method} practised on layouts from seed 2 000 000, which "
+                                 "evaluate refuses). Training seed 0.",
                            commands=[step.command for job in jobs for step in job.steps])
+
+
+def ppo_cost(arm: str, run: pathlib.Path) -> dict | None:
+    """What an arm's RL run cost, per iteration, from its ``progress.json``."""
+    progress = run / "rl" / "progress.json"
+    if not progress.exists():
+        return None
+    history = json.loads(progress.read_text())
+    wall = sum(h["collect_s"] + h.get("update_s", 0.0) for h in history)
+    return {"arm": arm, "iterations": len(history), "env_steps": history[-1]["frames"] if history else 0,
+            "wall_s": round(wall, 1), "collect_s": round(sum(h["collect_s"] for h in history), 1),
+            "steps_per_s": round(history[-1]["frames"] / max(wall, 1e-9), 1) if history else 0,
+            "train_success": [h["success_rate"] for h in history],
+            "correction": [h.get("correction") for h in history]}
+
+
+def rollout_cost(arm: str, run: pathlib.Path) -> dict | None:
+    """What an arm's self-imitation rollouts cost, from their dataset's ``meta.json``."""
+    meta_file = run / "rollouts" / "meta.json"
+    if not meta_file.exists():
+        return None
+    meta = json.loads(meta_file.read_text())
+    steps, wall = sum(a["length"] for a in meta["attempts"]), meta.get("collect_seconds", 0.0)
+    return {"arm": arm, "attempts": meta["num_attempts"], "kept": meta["num_episodes"],
+            "success_rate": meta["success_rate"], "env_steps": steps, "wall_s": round(wall, 1),
+            "steps_per_s": round(steps / wall, 1) if wall else None}
 
 
 if __name__ == "__main__":

@@ -149,6 +149,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         from_pixels=args.cameras is None or bool(args.cameras),
         # Unset, the noise is the task's default (Franka DEFAULT_NOISE, ALOHA none).
         noise=ExpertNoise() if args.no_noise else None if args.noise_scale is None else DEFAULT_NOISE.scaled(args.noise_scale),
+        policy=args.policy,
+        decay=args.decay,
     )
     command = "rpt-torchrl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.record_command else None
     try:
@@ -410,7 +412,8 @@ def _collect_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, required=True, help="episodes to store")
     parser.add_argument("--out", required=True, help="dataset directory (rerun to resume or append)")
     parser.add_argument("--workers", type=int, default=d["workers"], help="environment processes")
-    parser.add_argument("--image-size", type=int, default=d["image_size"], help="camera image side in pixels")
+    parser.add_argument("--image-size", type=int, default=d["image_size"],
+                        help="camera image side in pixels (default: 128; with --policy, the policy's)")
     parser.add_argument("--seed", type=int, default=d["seed"], help="base seed; episode i is seeded SEED + i")
     parser.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
     parser.add_argument("--cameras", type=_cameras, default=d["cameras"],
@@ -420,6 +423,13 @@ def _collect_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-scale", type=float, default=None,
                         help="multiply the Franka expert's pose noise (5 mm / 5 deg; default 1); 4 gives many failed "
                              "grasps. The ALOHA expert, as ACT's, has none")
+    parser.add_argument("--policy", default=None, metavar="RUN",
+                        help="a fine-tuned RPT or scratch run (`rpt-torchrl finetune --method rpt`) acts instead of "
+                             "the expert, as it is evaluated; its successful episodes are kept (self-imitation: "
+                             "fine-tune again on demonstrations plus these). Cameras and image size are its own "
+                             "(default: the scripted expert)")
+    parser.add_argument("--decay", type=float, default=d["decay"],
+                        help="the --policy's temporal-ensemble decay (ACT's m)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_collect, record_command=True)
 
@@ -683,7 +693,8 @@ def _rl_finetune_options(parser: argparse.ArgumentParser) -> None:
 
 SUBCOMMANDS: tuple[tuple[str, str, Callable[[argparse.ArgumentParser], None]], ...] = (
     ("render", "run one scripted episode and save a contact sheet of the cameras", _render_options),
-    ("collect", "collect scripted-expert trajectories into a dataset directory", _collect_options),
+    ("collect", "collect scripted-expert (or a fine-tuned policy's) trajectories into a dataset directory",
+     _collect_options),
     ("import", "import a LeRobot dataset from disk (v2.1 or v3.0; --recipe berkeley_rpt for the paper's data) "
                "as a dataset directory", _import_options),
     ("export", "write a dataset directory as a LeRobot v3.0 dataset (parquet, an mp4 per camera, meta)",

@@ -58,18 +58,37 @@ class CollectConfig:
             ``DEFAULT_NOISE``; ALOHA none, as ACT's scripted demonstrations).
         end_after_success: steps an episode continues once solved (then ``terminated``);
             ``None``: the task's default (Franka 5; ALOHA never: ACT's demonstrations run their 400 steps).
+        policy: a fine-tuned RPT or scratch run (``rpt-torchrl finetune --method rpt``) whose
+            actor acts instead of the scripted expert, as it is evaluated, behind its frozen
+            vision (:mod:`rpt_torchrl.agents.self_imitation`); its episodes are stored in the same
+            format (successes only, unless ``keep_failures``). ``cameras`` and ``image_size`` are
+            then the run's. ``None``: the scripted expert.
+        decay: the policy's temporal-ensemble decay (ACT's ``m``; ``policy`` only). Defaults to ``0.01``.
+
+    Examples:
+        >>> config = CollectConfig("pick", 10)
+        >>> config.cameras, config.image_size
+        (('hand', 'left', 'right'), 128)
+        >>> CollectConfig("pick", 10, cameras="hand,top")
+        Traceback (most recent call last):
+        ...
+        ValueError: cameras=['hand', 'top'] contains unknown ['top']; allowed: ['hand', 'left', 'right'].
     """
 
     task: str
     episodes: int
     workers: int = 1
-    image_size: int = 128
+    image_size: int | None = None
+    """``None``: 128, or the ``policy``'s."""
     cameras: tuple[str, ...] | None = None
     seed: int = 0
     keep_failures: bool = False
     from_pixels: bool = True
     noise: ExpertNoise | None = None
     end_after_success: int | None = None
+    policy: str | None = None
+    decay: float = 0.01
+    _policy_identity: dict[str, Any] | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         from rpt_torchrl.envs.make import _validate, robot_of
@@ -77,6 +96,10 @@ class CollectConfig:
         aloha = robot_of(self.task).name == "aloha"
         if isinstance(self.cameras, str):
             self.cameras = tuple(c for c in self.cameras.split(",") if c)
+        if self.policy is not None:
+            self._take_policy_inputs()
+        if self.image_size is None:
+            self.image_size = 128
         if self.cameras is None:
             self.cameras = robot_of(self.task).default_cameras
         self.cameras = tuple(self.cameras) if self.from_pixels else ()
@@ -90,8 +113,28 @@ class CollectConfig:
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int; got {value!r}.")
 
+    def _take_policy_inputs(self) -> None:
+        """The policy's cameras and image size (a different one asked for is an error) and identity."""
+        from rpt_torchrl.agents.self_imitation import policy_inputs
+
+        if not self.from_pixels:
+            raise ValueError("policy: a fine-tuned actor looks at camera frames; collect with from_pixels=True.")
+        inputs = policy_inputs(self.policy)
+        asked = {"cameras": None if self.cameras is None else tuple(self.cameras), "image_size": self.image_size}
+        for name, value in asked.items():
+            if value is not None and value != inputs[name]:
+                raise ValueError(f"{name}={value!r}: policy {self.policy} sees {inputs[name]!r}; leave "
+                                 f"--{name.replace('_', '-')} unset to use the policy's.")
+        self.cameras, self.image_size = inputs["cameras"], inputs["image_size"]
+        if not self.decay > 0:
+            raise ValueError(f"decay must be > 0 (the temporal ensemble's weight exponent); got {self.decay}.")
+        self._policy_identity = {"run": inputs["run"], "sha256": inputs["sha256"], "decay": self.decay}
+
     def identity(self) -> dict[str, Any]:
-        """The fields that make two collections the same dataset (``episodes`` may grow)."""
+        """The fields that make two collections the same dataset (``episodes`` may grow): the
+        expert's noise, or the policy's checkpoint (by sha256) and execution."""
+        source = ({"noise": dataclasses.asdict(self.noise)} if self.policy is None
+                  else {"policy": self._policy_identity})
         return {
             "task": self.task,
             "cameras": list(self.cameras),
@@ -99,7 +142,7 @@ class CollectConfig:
             "seed": self.seed,
             "keep_failures": self.keep_failures,
             "from_pixels": self.from_pixels,
-            "noise": dataclasses.asdict(self.noise),
+            **source,
             "end_after_success": self.end_after_success,
         }
 
@@ -225,6 +268,7 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
              progress: bool) -> dict:
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    started = time.perf_counter()
     old_meta = read_meta(out) if (out / META_FILE).exists() else None
     if old_meta is not None:
         _check_same(config, old_meta["collection"], out)
@@ -241,11 +285,15 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
     next_id = max((a["episode"] for a in attempts), default=-1) + 1
 
     if stored < config.episodes:
-        policy = make_expert(config.task, noise=config.noise, seed=config.seed)
+        if config.policy is None:
+            policy, make_env, not_stored = make_expert(config.task, noise=config.noise, seed=config.seed), \
+                functools.partial(collection_env, config), ()
+        else:
+            from rpt_torchrl.agents.self_imitation import actor_rollouts
+
+            policy, make_env, not_stored = actor_rollouts(config)
         w = config.workers
-        env_fns = [
-            functools.partial(collection_env, config, range(next_id + i, 2**62, w)) for i in range(w)
-        ]
+        env_fns = [functools.partial(make_env, episode_ids=range(next_id + i, 2**62, w)) for i in range(w)]
         frames = 64 * w
         bar = _Progress(config.episodes, stored, progress)
         collector = None
@@ -262,7 +310,8 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
                     episode = int(rows[EPISODE_KEY][0])
                     if episode < 0:
                         continue  # surplus ids
-                    pending.setdefault(episode, []).append(rows.exclude(*_DROPPED_KEYS))
+                    pending.setdefault(episode, []).append(rows.exclude(*_DROPPED_KEYS, *not_stored,
+                                                                         *(("next", k) for k in not_stored)))
                     if not bool(rows["next", "done"][-1]):
                         continue
                     steps = torch.cat(pending.pop(episode), 0)
@@ -287,7 +336,8 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
         shutil.rmtree(partial)
         return old_meta
 
-    meta = _consolidate(out, config, old_meta, shard_dirs, attempts, command)
+    seconds = (old_meta or {}).get("collect_seconds", 0.0) + time.perf_counter() - started
+    meta = _consolidate(out, config, old_meta, shard_dirs, attempts, command, seconds=seconds)
     shutil.rmtree(partial)
     return meta
 
@@ -308,7 +358,7 @@ def _episode_runs(batch: TensorDictBase):
         start += count
 
 
-def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
+def _consolidate(out, config, old_meta, shard_dirs, attempts, command, *, seconds: float) -> dict:
     """One memmap of all stored episodes in id order (:func:`~rpt_torchrl.data.shards.consolidate`),
     then ``meta.json``, then cleanup."""
     if old_meta is None and not shard_dirs:
@@ -348,6 +398,7 @@ def _consolidate(out, config, old_meta, shard_dirs, attempts, command) -> dict:
         "seeds": {"base": config.seed, "episode_seed": "base + episode", "expert_noise_seed": "(base, episode)"},
         "collection": config.identity(),
         "command": command,
+        "collect_seconds": round(seconds, 1),  # over every call that added episodes (an interrupted one's lost)
         "statistics": {
             "state": statistics(data.get(STATE_KEY)),
             "action": statistics(data.get(ACTION_KEY)),
