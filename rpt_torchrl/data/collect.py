@@ -286,8 +286,8 @@ def _collect(config: CollectConfig, out: pathlib.Path, partial: pathlib.Path, *,
 
     if stored < config.episodes:
         if config.policy is None:
-            policy, make_env, not_stored = make_expert(config.task, noise=config.noise, seed=config.seed), \
-                functools.partial(collection_env, config), ()
+            policy = make_expert(config.task, noise=config.noise, seed=config.seed)
+            make_env, not_stored = functools.partial(collection_env, config), ()
         else:
             from rpt_torchrl.agents.self_imitation import actor_rollouts
 
