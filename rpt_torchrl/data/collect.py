@@ -35,6 +35,9 @@ from rpt_torchrl.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY
 
 logger = logging.getLogger(__name__)
 
+DEFAULT_IMAGE_SIZE = 128
+"""Camera image side (pixels) of a collection that does not name one (a ``policy`` collection takes the policy's)."""
+
 _DROPPED_KEYS = (("next", "observation", "image"), ("next", "privileged"), ("next", EPISODE_KEY), "collector")
 """Not stored: next-step images and poses repeat the following row; collector bookkeeping."""
 
@@ -79,7 +82,7 @@ class CollectConfig:
     episodes: int
     workers: int = 1
     image_size: int | None = None
-    """``None``: 128, or the ``policy``'s."""
+    """``None``: :data:`DEFAULT_IMAGE_SIZE`, or the ``policy``'s."""
     cameras: tuple[str, ...] | None = None
     seed: int = 0
     keep_failures: bool = False
@@ -99,7 +102,7 @@ class CollectConfig:
         if self.policy is not None:
             self._take_policy_inputs()
         if self.image_size is None:
-            self.image_size = 128
+            self.image_size = DEFAULT_IMAGE_SIZE
         if self.cameras is None:
             self.cameras = robot_of(self.task).default_cameras
         self.cameras = tuple(self.cameras) if self.from_pixels else ()

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rpt_torchrl.data.collect import CollectConfig
+from rpt_torchrl.data.collect import DEFAULT_IMAGE_SIZE
 from rpt_torchrl.data.convert import RESAMPLING_RULE, check_finite, episode_rows, frame_selection, resize_frames, \
     write_dataset
 from rpt_torchrl.data.lerobot.recipes import RECIPES, Recipe
@@ -72,7 +72,7 @@ class LeRobotImportConfig:
     state: Sequence[str] | str | None = None
     action: Sequence[str] | str | None = None
     fps: float = CONTROL_HZ
-    image_size: int = CollectConfig.image_size
+    image_size: int = DEFAULT_IMAGE_SIZE
     recipe: str | None = None
     max_episodes: int | None = None
 
