@@ -40,7 +40,8 @@ class Step:
     done: pathlib.Path
     min_episodes: int | None = None
     """For a dataset's ``meta.json`` or an evaluation's ``results.json``: finished once it holds this
-    many episodes (a larger ``--eval-episodes`` evaluates a point again, on more layouts)."""
+    many episodes (a larger ``--eval-episodes`` evaluates a point again: only its new layouts run,
+    ``evaluate`` keeps the finished ones)."""
 
     def finished(self) -> bool:
         if not self.done.exists():

@@ -336,7 +336,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     low, high = result["ci95"]
     print(f"{args.task}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
           f"(95% CI {low:.1%}-{high:.1%}), seeds {result['seeds'][0]}..{result['seeds'][1]}, "
-          f"{result['elapsed_s']:.0f} s -> {args.out}/results.json")
+          f"{result['elapsed_s']:.0f} s" + (f" ({result['episodes_reused']} episodes kept from before)"
+                                             if result["episodes_reused"] else "") + f" -> {args.out}/results.json")
     return 0
 
 
@@ -625,7 +626,9 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, choices=_env_task_names(), help="the task to run")
     parser.add_argument("--episodes", type=int, default=d["episodes"], help="evaluation episodes")
     parser.add_argument("--seed", type=int, default=d["seed"], help="base seed; episode i is seeded SEED + i")
-    parser.add_argument("--out", required=True, help="directory for results.json and the videos")
+    parser.add_argument("--out", required=True,
+                        help="directory for results.json, the videos and episodes/ (every finished episode: a rerun "
+                             "into it resumes, a larger --episodes runs only the new layouts)")
     parser.add_argument("--workers", type=int, default=d["workers"], help="ParallelEnv processes")
     parser.add_argument("--replan-interval", type=int, default=d["replan_interval"],
                         help="actions executed per chunk (default: all)")

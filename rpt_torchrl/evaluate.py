@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+import json
 import logging
 import os
 import pathlib
 import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -24,31 +27,37 @@ EXPLORATIONS = {"deterministic": ExplorationType.DETERMINISTIC, "random": Explor
 """The TorchRL interaction types a rollout may run under (``--exploration``)."""
 
 
-def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_episodes: int = 0,
-                 cameras=CAMERAS, progress: bool = False) -> tuple[list[dict[str, Any]], dict[int, list]]:
-    """Steps a batched env (from :func:`~rpt_torchrl.policy.batched_policy_env`) until episodes
-    ``0 … episodes-1`` are done; returns one record per episode and the frames of up to
+def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int | Sequence[int], video_episodes: int = 0,
+                 cameras=CAMERAS, progress: bool = False,
+                 on_episode: Callable[[dict[str, Any]], None] | None = None,
+                 ) -> tuple[list[dict[str, Any]], dict[int, list]]:
+    """Steps a batched env (from :func:`~rpt_torchrl.policy.batched_policy_env`) until the episodes
+    are done: ``episodes`` is a count ``n`` (ids ``0 … n-1``) or the ids, as the env was given
+    them. Returns one record per episode, in id order, and the frames of up to
     ``video_episodes`` episodes (``{id: [step frames {camera: HxWx3}]}``): the first successful
     ones, topped up with the first failures when fewer succeed (a video shows the policy working
-    where it does, and how it fails where it never does)."""
+    where it does, and how it fails where it never does). ``on_episode(record)`` is called as
+    each episode finishes (:func:`evaluate` stores it there, so a stopped evaluation resumes)."""
     from tqdm.auto import tqdm
+
+    wanted = set(range(episodes)) if isinstance(episodes, int) else set(episodes)
 
     # Not torchrl's Collector (nor Evaluator, built on it): on ParallelEnv its carrier drops the policy's state.
     results: dict[int, dict[str, Any]] = {}
     recording: dict[int, list] = {}  # frames of the episodes in flight
     kept: dict[bool, dict[int, list]] = {True: {}, False: {}}  # finished episodes' frames, by success
     running: dict[int, dict[str, Any]] = {}
-    bar = tqdm(total=episodes, desc="evaluate", unit="ep", disable=not progress)
+    bar = tqdm(total=len(wanted), desc="evaluate", unit="ep", disable=not progress)
     td = env.reset()
     with torch.no_grad():
-        while len(results) < episodes:
+        while len(results) < len(wanted):
             td = policy(td)
             td, root = env.step_and_maybe_reset(td)
             ids = td.get(EPISODE_KEY).reshape(-1).tolist()
             success = td.get(("next", SUCCESS_KEY)).reshape(len(ids), -1).any(-1).tolist()
             done = td.get(("next", "done")).reshape(len(ids), -1).any(-1).tolist()
             for i, ep in enumerate(ids):
-                if ep < 0 or ep >= episodes or ep in results:
+                if ep not in wanted or ep in results:
                     continue
                 rec = running.setdefault(ep, {"episode": ep, "success": False, "steps": 0})
                 rec["success"] |= bool(success[i])
@@ -58,6 +67,8 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int, video_epis
                         {c: td.get(("next", *image_key(c)))[i].cpu().numpy() for c in cameras})
                 if done[i]:
                     results[ep] = running.pop(ep)
+                    if on_episode is not None:
+                        on_episode(results[ep])
                     clip, group = recording.pop(ep, None), kept[results[ep]["success"]]
                     if clip is not None and len(group) < video_episodes:
                         group[ep] = clip
@@ -119,6 +130,78 @@ def check_robot(meta: dict[str, Any], task: str) -> None:
                          f"{sizes[0]}, action {sizes[1]}): evaluate it on a task of its own robot.")
 
 
+EPISODES_DIR = "episodes"
+"""Under an evaluation's ``out``: its settings (``identity.json``) and one shard per finished episode
+(:mod:`rpt_torchrl.data.shards`), so a stopped evaluation resumes where it was, and a larger
+``--episodes`` runs only the new layouts."""
+
+
+def finished_episodes(out: str | os.PathLike, identity: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    """The episode records (``{id: record}``) an earlier evaluation into ``out`` finished with ``identity``.
+
+    Raises :class:`~rpt_torchrl.identity.SettingsMismatchError`, naming the fields, when ``out``
+    holds episodes of another policy file, task, seed, executor or exploration.
+
+    Examples:
+        >>> import tempfile
+        >>> finished_episodes(tempfile.mkdtemp(), {"task": "pick"})
+        {}
+    """
+    from rpt_torchrl.data.shards import read_shards
+    from rpt_torchrl.identity import check_identity
+
+    store = pathlib.Path(out) / EPISODES_DIR
+    recorded = store / "identity.json"
+    if not recorded.exists():
+        return {}
+    check_identity(json.loads(recorded.read_text()), identity, where=store,
+                   fix="pass another --out (a new folder evaluates from the first episode)")
+    records, _ = read_shards(store, set())
+    finished: dict[int, dict[str, Any]] = {}
+    for record in records:
+        finished.setdefault(record["episode"], record)
+    return finished
+
+
+def adopt_earlier_results(out: str | os.PathLike, identity: dict[str, Any], *,
+                          checkpoint: str | os.PathLike) -> int:
+    """Moves the episodes of a ``results.json`` written before evaluations kept their episodes into
+    ``out/episodes``, so extending such an evaluation runs only its new layouts; returns how many.
+
+    That file records no checkpoint digest, so its episodes are adopted only when it records the
+    same task, seed, executor and exploration as ``identity`` and was written after ``checkpoint``
+    last changed (the policy it evaluated is this one). Anything else adopts nothing (``0``).
+    """
+    out = pathlib.Path(out)
+    earlier = out / "results.json"
+    if (out / EPISODES_DIR / "identity.json").exists() or not earlier.exists():
+        return 0
+    from rpt_torchrl.identity import same_identity
+
+    result = json.loads(earlier.read_text())
+    if "episodes_run" in result or earlier.stat().st_mtime <= pathlib.Path(checkpoint).stat().st_mtime:
+        return 0
+    fields = [k for k in identity if k != "checkpoint_sha256"]
+    if not same_identity({"exploration": "deterministic", **result}, identity, fields=fields):
+        return 0
+    keep = _episode_store(out, identity)
+    for record in result.get("per_episode", []):
+        keep(record)
+    return len(result.get("per_episode", []))
+
+
+def _episode_store(out: pathlib.Path, identity: dict[str, Any]) -> Callable[[dict[str, Any]], None]:
+    """A writer of finished episodes into ``out/episodes`` (one shard each, written whole or not at all)."""
+    from rpt_torchrl.data.shards import next_shard, write_shard
+
+    store = out / EPISODES_DIR
+    store.mkdir(parents=True, exist_ok=True)
+    if not (store / "identity.json").exists():
+        write_json_atomic(store / "identity.json", identity)
+    index = itertools.count(next_shard(store))
+    return lambda record: write_shard(store, next(index), None, record)
+
+
 def evaluate(
     policy_run: str | os.PathLike,
     *,
@@ -144,6 +227,13 @@ def evaluate(
     with (its file is checked by sha256). Writes ``results.json`` and ``video`` GIFs into
     ``out``: ``episode_XXXX_success.gif`` of the first successful episodes, then
     ``episode_XXXX_failure.gif`` of the first failures when fewer succeed.
+
+    Resumable: each finished episode is stored in ``out/episodes`` (:data:`EPISODES_DIR`) as it
+    ends, so a stopped evaluation runs only the episodes it had not finished, and a larger
+    ``episodes`` into the same ``out`` runs only the new layouts (episode ``i``'s outcome depends
+    on its seed alone, not on which worker ran it or when). Those records are kept for the
+    checkpoint file (by sha256), task, seed, executor and exploration they were run with; other
+    settings are refused, naming the fields. GIFs are chosen among the episodes run this time.
 
     Keyword Args:
         task: the task to run.
@@ -175,8 +265,9 @@ def evaluate(
     from rpt_torchrl.data.format import read_meta
     from rpt_torchrl.device import resolve_device
     from rpt_torchrl.policy import batched_policy_env, make_policy
-    from rpt_torchrl.train.checkpoint import load_checkpoint
+    from rpt_torchrl.train.checkpoint import CHECKPOINT_FILE, load_checkpoint
     from rpt_torchrl.train.finetune import actor_inputs, load_actor
+    from rpt_torchrl.vision.checkpoint import sha256_file
     from rpt_torchrl.viz import save_gif, side_by_side
 
     if exploration not in EXPLORATIONS:
@@ -201,30 +292,44 @@ def evaluate(
     check_robot(metas[0], task)
     image_size = metas[0].get("image_size", loaded.get("image_size", 64))
     cameras, context_length = actor_inputs(payload)
-    env = batched_policy_env(task, num_envs=min(workers, episodes), episodes=episodes, seed=seed, parallel=parallel,
-                             encoder=vision, context_length=context_length, cameras=cameras,
-                             image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"],
-                             env_options=env_options, transforms=transforms,
-                             # on the CPU, today's path: the workers encode their own frames side by side
-                             device=device if device.type != "cpu" else None)
+    out = pathlib.Path(out)
+    checkpoint_file = pathlib.Path(policy_run)
+    checkpoint_file = checkpoint_file / CHECKPOINT_FILE if checkpoint_file.is_dir() else checkpoint_file
+    episode_identity = {
+        "checkpoint_sha256": sha256_file(checkpoint_file),
+        "task": task, "seed": seed, "replan_interval": replan_interval or actor.chunk_size,
+        "temporal_ensemble": temporal_ensemble, "exploration": exploration,
+    }
+    adopt_earlier_results(out, episode_identity, checkpoint=checkpoint_file)
+    finished = finished_episodes(out, episode_identity)
+    missing = [i for i in range(episodes) if i not in finished]
     start = time.perf_counter()
-    try:
-        with set_exploration_type(EXPLORATIONS[exploration]):
-            records, frames = run_episodes(env, policy, episodes=episodes, video_episodes=video, cameras=cameras,
-                                           progress=progress)
-    finally:
-        env.close()
+    frames: dict[int, list] = {}
+    if missing:
+        keep = _episode_store(out, episode_identity)
+        env = batched_policy_env(task, num_envs=min(workers, len(missing)), episodes=missing, seed=seed,
+                                 parallel=parallel, encoder=vision, context_length=context_length, cameras=cameras,
+                                 image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"],
+                                 env_options=env_options, transforms=transforms,
+                                 # on the CPU, today's path: the workers encode their own frames side by side
+                                 device=device if device.type != "cpu" else None)
+        try:
+            with set_exploration_type(EXPLORATIONS[exploration]):
+                new, frames = run_episodes(env, policy, episodes=missing, video_episodes=video, cameras=cameras,
+                                           progress=progress,
+                                           on_episode=lambda rec: keep({**rec, "seed": seed + rec["episode"]}))
+        finally:
+            env.close()
+        finished.update({rec["episode"]: {**rec, "seed": seed + rec["episode"]} for rec in new})
     elapsed = time.perf_counter() - start
-    for rec in records:
-        rec["seed"] = seed + rec["episode"]
+    records = [finished[i] for i in range(episodes)]
     successes = sum(r["success"] for r in records)
     low, high = wilson_interval(successes, len(records))
-    out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     videos = []
     for ep, steps in frames.items():  # successes first
         clip = side_by_side({c: [f[c] for f in steps] for c in cameras})
-        outcome = "success" if records[ep]["success"] else "failure"
+        outcome = "success" if finished[ep]["success"] else "failure"
         videos.append(str(save_gif(clip, out / f"episode_{ep:04d}_{outcome}.gif")))
     result = {
         "task": task, "policy": str(pathlib.Path(policy_run).resolve()),
@@ -235,7 +340,8 @@ def evaluate(
         "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
         "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,
         "temporal_ensemble": temporal_ensemble, "exploration": exploration, "encoder": identity, "workers": workers, "device": str(device),
-        "elapsed_s": round(elapsed, 1), "steps": sum(r["steps"] for r in records),
+        "elapsed_s": round(elapsed, 1), "episodes_run": len(missing), "episodes_reused": episodes - len(missing),
+        "steps": sum(r["steps"] for r in records),
         "train_demos": len(payload["demos"]["train"]), "per_episode": records, "videos": videos,
     }
     write_json_atomic(out / "results.json", result)

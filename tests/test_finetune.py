@@ -125,10 +125,75 @@ def test_collect_encode_finetune_evaluate(tmp_path, monkeypatch, pick_demos):
     seen, run_episodes = [], evaluation.run_episodes
     monkeypatch.setattr(evaluation, "run_episodes", lambda *a, **k: seen.append(interaction_type()) or run_episodes(*a, **k))
     for flag in ([], ["--exploration", "random"]):
+        out = tmp_path / f"ev_{(flag[1:] or ['deterministic'])[0]}"
         assert main(["evaluate", "--policy", str(tmp_path / "bc"), "--task", "pick", "--episodes", "1", "--workers", "1",
-                     "--out", str(tmp_path / "ev_x"), "--quiet", *flag]) == 0
-        assert json.loads((tmp_path / "ev_x" / "results.json").read_text())["exploration"] == (flag[1:] or ["deterministic"])[0]
+                     "--out", str(out), "--quiet", *flag]) == 0
+        assert json.loads((out / "results.json").read_text())["exploration"] == (flag[1:] or ["deterministic"])[0]
     assert [str(t) for t in seen] == ["deterministic", "random"]
+
+
+@pytest.mark.slow
+def test_evaluation_resumes_and_extends_with_the_outcomes_of_a_fresh_one(tmp_path, monkeypatch, pick_demos):
+    """Finished episodes are kept as they end: a stopped or extended evaluation runs only the missing
+    ones, on other workers, and ends with the per-episode outcomes of one uninterrupted run."""
+    import rpt_torchrl.data.shards as shards
+    from rpt_torchrl.cli import main
+    from rpt_torchrl.evaluate import EPISODES_DIR, evaluate
+
+    encoded = pick_demos.encode("franka")
+    assert main(["finetune", "--data", str(encoded), "--init", "scratch", "--epochs", "1", "--batch-size",
+                 "16", "--out", str(tmp_path / "bc"), "--quiet", "--val-fraction", "0", "--config", "hidden_dim=32",
+                 "num_heads=2", "num_blocks=1", "context_length=4"]) == 0
+    args = dict(task="pick", progress=False, temporal_ensemble=0.01)
+
+    def outcomes(result):
+        return [(r["episode"], r["seed"], r["success"], r["steps"]) for r in result["per_episode"]]
+
+    fresh = evaluate(tmp_path / "bc", episodes=4, workers=2, out=tmp_path / "fresh", **args)
+    assert fresh["episodes_run"] == 4 and len(list((tmp_path / "fresh" / EPISODES_DIR).glob("shard-*"))) == 4
+
+    # stopped after its first finished episode (a kill between two episodes)
+    write_shard, written = shards.write_shard, []
+
+    def stop_after_one(*a, **k):
+        if written:
+            raise KeyboardInterrupt
+        written.append(write_shard(*a, **k))
+
+    monkeypatch.setattr(shards, "write_shard", stop_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(tmp_path / "bc", episodes=3, workers=1, out=tmp_path / "resumed", **args)
+    monkeypatch.setattr(shards, "write_shard", write_shard)
+    assert not (tmp_path / "resumed" / "results.json").exists()
+    resumed = evaluate(tmp_path / "bc", episodes=3, workers=1, out=tmp_path / "resumed", **args)
+    assert (resumed["episodes_reused"], resumed["episodes_run"]) == (1, 2)
+    extended = evaluate(tmp_path / "bc", episodes=4, workers=2, out=tmp_path / "resumed", **args)
+    assert (extended["episodes_reused"], extended["episodes_run"]) == (3, 1)
+    assert outcomes(extended) == outcomes(fresh)
+    # fewer episodes than stored: a summary of the first ones; the others stay for a later, larger one
+    assert outcomes(evaluate(tmp_path / "bc", episodes=2, out=tmp_path / "resumed", **args)) == outcomes(fresh)[:2]
+    assert evaluate(tmp_path / "bc", episodes=4, out=tmp_path / "resumed", **args)["episodes_run"] == 0
+
+    # an evaluation from before the episode store: adopted if written after the checkpoint, with the same settings
+    import os
+    import shutil
+
+    shutil.rmtree(tmp_path / "fresh" / EPISODES_DIR)
+    earlier = {k: v for k, v in fresh.items() if k not in ("episodes_run", "episodes_reused")}
+    (tmp_path / "fresh" / "results.json").write_text(json.dumps(earlier))
+    checkpoint = tmp_path / "bc" / "checkpoint.pt"
+    os.utime(checkpoint, (checkpoint.stat().st_atime, (tmp_path / "fresh" / "results.json").stat().st_mtime + 10))
+    assert evaluate(tmp_path / "bc", episodes=4, out=tmp_path / "fresh", **args)["episodes_run"] == 4  # retrained since
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "results.json").write_text(json.dumps(earlier))
+    adopted = evaluate(tmp_path / "bc", episodes=4, out=tmp_path / "old", **args)
+    assert (adopted["episodes_reused"], outcomes(adopted)) == (4, outcomes(fresh))
+
+    # other settings are refused with a one-line error naming the field; the stored episodes stay
+    code = main(["evaluate", "--policy", str(tmp_path / "bc"), "--task", "pick", "--episodes", "4",
+                 "--temporal-ensemble", "0.5", "--out", str(tmp_path / "resumed"), "--quiet"])
+    assert code == 2
+    assert len(list((tmp_path / "resumed" / EPISODES_DIR).glob("shard-*"))) == 4
 
 
 def _encoded_by(path, sha256, spec):

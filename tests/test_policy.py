@@ -419,3 +419,23 @@ def test_expert_oracle_reaches_the_expert_success_rate(executor):
     assert [r["episode"] for r in records] == [0, 1, 2, 3]
     assert all(r["success"] for r in records), records
     assert any(bool(s.any() and not s.all()) for s in seen)  # one env started an episode while the other went on
+
+
+def test_an_episode_runs_the_same_whichever_worker_runs_it_and_after_whatever_episodes():
+    """What a resumed evaluation relies on: episode ``i``'s outcome and length depend on its seed alone.
+    Episodes 1 and 3 of a 4-episode, 2-worker run are run again, alone, by one worker."""
+    from rpt_torchrl.evaluate import run_episodes
+
+    def outcomes(episodes, num_envs):
+        env = batched_policy_env("pick", num_envs=num_envs, episodes=episodes, seed=1_000_000, parallel=False,
+                                 encoder=None, context_length=4)
+        policy = make_policy(ExpertChunkOracle("pick", chunk_size=16, advance=4), chunk_size=16, replan_interval=4)
+        stored = []
+        records, _ = run_episodes(env, policy, episodes=episodes, cameras=(), on_episode=stored.append)
+        env.close()
+        assert sorted(r["episode"] for r in stored) == [r["episode"] for r in records]
+        return {r["episode"]: (r["success"], r["steps"]) for r in records}
+
+    every = outcomes(4, 2)
+    assert len({steps for _, steps in every.values()}) > 1  # layouts differ: lengths tell the episodes apart
+    assert outcomes([3, 1], 1) == {1: every[1], 3: every[3]}

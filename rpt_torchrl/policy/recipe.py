@@ -109,17 +109,18 @@ _OBSERVATION_OPTIONS = ("encoder", "context_length", "image_mean", "image_std", 
 """The :func:`policy_env` options of :func:`policy_transforms` alone (``cameras`` is both parts')."""
 
 
-def batched_policy_env(task: str, *, num_envs: int, episodes: int, seed: int, parallel: bool = True,
-                       device: str | torch.device | None = None, **kwargs) -> EnvBase:
-    """``num_envs`` :func:`policy_env` workers sharing episodes ``0 … episodes-1`` round-robin.
+def batched_policy_env(task: str, *, num_envs: int, episodes: int | Sequence[int], seed: int,
+                       parallel: bool = True, device: str | torch.device | None = None, **kwargs) -> EnvBase:
+    """``num_envs`` :func:`policy_env` workers sharing the episodes round-robin.
 
-    Worker ``w`` runs episodes ``w, w + num_envs, …``; once its share is done it runs surplus
-    episodes with negative ids, which evaluation ignores. ``ParallelEnv`` (one process per
-    worker) or ``SerialEnv``.
+    Worker ``w`` runs the ``w``-th, ``(w + num_envs)``-th, … of the episode ids; once its share is
+    done it runs surplus episodes with negative ids, which evaluation ignores. ``ParallelEnv``
+    (one process per worker) or ``SerialEnv``.
 
     Keyword Args:
         num_envs: workers.
-        episodes: episodes to share.
+        episodes: the episodes to share: a count ``n`` (ids ``0 … n-1``) or the ids themselves
+            (a resumed evaluation runs only the ones it has not finished).
         seed: episode ``i`` is seeded ``seed + i``.
         parallel: ``ParallelEnv`` (``False``, or one worker: ``SerialEnv``). Defaults to ``True``.
         device: where the observation transforms run. Defaults to ``None``: in each worker, on
@@ -132,15 +133,17 @@ def batched_policy_env(task: str, *, num_envs: int, episodes: int, seed: int, pa
     """
     cls = ParallelEnv if parallel and num_envs > 1 else SerialEnv
     options = {"mp_start_method": "spawn"} if cls is ParallelEnv else {}
+    ids = list(range(episodes)) if isinstance(episodes, int) else list(episodes)
+    shares = [ids[w::num_envs] for w in range(num_envs)]
     if device is None:
-        factories = [functools.partial(policy_env, task, episode_ids=range(w, episodes, num_envs), seed=seed,
-                                       **kwargs) for w in range(num_envs)]
+        factories = [functools.partial(policy_env, task, episode_ids=shares[w], seed=seed, **kwargs)
+                     for w in range(num_envs)]
         return cls(num_envs, factories, **options)
     observation = {k: kwargs.pop(k) for k in _OBSERVATION_OPTIONS if k in kwargs}
     encoder, transforms = observation.pop("encoder"), observation.pop("transforms", None)
     cameras = kwargs.get("cameras", CAMERAS)
     factories = [functools.partial(rendering_env, task, pixels=encoder is not None,
-                                   episode_ids=range(w, episodes, num_envs), seed=seed, **kwargs)
+                                   episode_ids=shares[w], seed=seed, **kwargs)
                  for w in range(num_envs)]
     env = TransformedEnv(cls(num_envs, factories, device=device, **options))
     for transform in policy_transforms(encoder, cameras=cameras, **observation):
