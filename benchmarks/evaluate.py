@@ -101,20 +101,27 @@ def end_to_end(policy: str, task: str, episodes: int, *, rounds: int, workers: i
                temporal_ensemble: float | None) -> dict[str, dict]:
     """``rpt-torchrl evaluate`` itself on the old and the new env path, the same seeds, taking turns.
 
-    Each of ``rounds`` rounds evaluates ``episodes`` layouts on both paths (old first, then new),
-    so load from other processes falls on both alike. The old path here keeps the new control
+    Each of ``rounds`` rounds evaluates ``episodes`` layouts on every path (old first, then new),
+    so load from other processes falls on all alike. The old path here keeps the new control
     ramp (one per control step), so its time is, if anything, too short: the speed-up is a
-    lower bound. Returns per path: episodes, seconds, env steps and every episode's success.
+    lower bound. With open-loop chunks (no ``temporal_ensemble``) a third path, *new + frame
+    schedule*, renders and encodes only the steps the queries read (``evaluate``'s default);
+    *new* and *old* render every step. Returns per path: episodes, seconds, env steps, frames
+    rendered and every episode's success.
     """
     from rpt_torchrl.evaluate import EVAL_SEED, evaluate
 
-    totals = {name: {"episodes": 0, "seconds": 0.0, "steps": 0, "success": []} for name in ("old", "new")}
+    paths = [("old", OLD_ENV_PATH, False), ("new", None, False)]
+    if temporal_ensemble is None:  # an ensemble reads every step: there is nothing to skip
+        paths.append(("new + frame schedule", None, True))
+    totals = {name: {"episodes": 0, "seconds": 0.0, "steps": 0, "rendered": 0, "success": []} for name, *_ in paths}
     with tempfile.TemporaryDirectory() as scratch:
         for r in range(rounds):
-            for name, options in (("old", OLD_ENV_PATH), ("new", None)):
+            for name, options, skip in paths:
                 result = evaluate(policy, task=task, episodes=episodes, seed=EVAL_SEED, workers=workers,
                                   temporal_ensemble=temporal_ensemble, out=pathlib.Path(scratch) / f"{name}{r}",
-                                  env_options=options, progress=False)
+                                  env_options=options, progress=False, skip_unread_frames=skip)
+                totals[name]["rendered"] += result["steps_rendered"]
                 total = totals[name]
                 total["episodes"] += result["episodes"]
                 total["seconds"] += result["elapsed_s"]
@@ -151,15 +158,15 @@ def main() -> None:
                             temporal_ensemble=args.temporal_ensemble or None)
         print(f"\n`rpt-torchrl evaluate` end to end: {args.policy}, {args.workers} workers, "
               f"{args.rounds} rounds x {args.eval_episodes} layouts per path, the paths taking turns")
-        print("| env path | episodes | seconds | episodes/s | env steps/s | successes |")
-        print("|---|---|---|---|---|---|")
+        print("| env path | episodes | seconds | episodes/s | env steps/s | steps rendered | successes | speed-up vs old |")
+        print("|---|---|---|---|---|---|---|---|")
+        old = totals["old"]
         for name, t in totals.items():
+            same = "the same episodes succeed" if t["success"] == old["success"] else "SUCCESSES DIFFER"
+            speedup = (t["episodes"] / t["seconds"]) / (old["episodes"] / old["seconds"])
             print(f"| {name} | {t['episodes']} | {t['seconds']:.1f} | {t['episodes'] / t['seconds']:.3f} | "
-                  f"{t['steps'] / t['seconds']:.1f} | {sum(t['success'])} |")
-        old, new = totals["old"], totals["new"]
-        same = old["success"] == new["success"]
-        print(f"| speed-up | | | x{(new['episodes'] / new['seconds']) / (old['episodes'] / old['seconds']):.2f} | | "
-              f"{'the same episodes succeed' if same else 'SUCCESSES DIFFER'} |")
+                  f"{t['steps'] / t['seconds']:.1f} | {t['rendered'] / t['steps']:.0%} | {sum(t['success'])} "
+                  f"({same}) | x{speedup:.2f} |")
 
     print("\n| env path | cameras | step ms | reset ms | steps/s (resets in) |")
     print("|---|---|---|---|---|")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
@@ -16,7 +17,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rpt_torchrl.atomic import write_json_atomic
-from rpt_torchrl.keys import CAMERAS, EPISODE_KEY, SUCCESS_KEY, image_key
+from rpt_torchrl.keys import CAMERAS, EPISODE_KEY, RENDERED_KEY, SUCCESS_KEY, image_key
 from rpt_torchrl.stats import wilson_interval
 
 log = logging.getLogger(__name__)
@@ -56,13 +57,17 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int | Sequence[
             ids = td.get(EPISODE_KEY).reshape(-1).tolist()
             success = td.get(("next", SUCCESS_KEY)).reshape(len(ids), -1).any(-1).tolist()
             done = td.get(("next", "done")).reshape(len(ids), -1).any(-1).tolist()
+            rendered = td.get(("next", *RENDERED_KEY), None)  # a frame-scheduled env: only those steps have frames
+            rendered = None if rendered is None else rendered.reshape(len(ids), -1).any(-1).tolist()
             for i, ep in enumerate(ids):
                 if ep not in wanted or ep in results:
                     continue
                 rec = running.setdefault(ep, {"episode": ep, "success": False, "steps": 0})
                 rec["success"] |= bool(success[i])
                 rec["steps"] += 1
-                if video_episodes and len(kept[True]) < video_episodes:
+                if rendered is not None:  # steps whose frames were rendered
+                    rec["rendered"] = rec.get("rendered", 0) + int(rendered[i])
+                if video_episodes and len(kept[True]) < video_episodes and (rendered is None or rendered[i]):
                     recording.setdefault(ep, []).append(
                         {c: td.get(("next", *image_key(c)))[i].cpu().numpy() for c in cameras})
                 if done[i]:
@@ -219,6 +224,7 @@ def evaluate(
     env_options: dict[str, Any] | None = None,
     progress: bool = True,
     device: str | torch.device = "auto",
+    skip_unread_frames: bool = True,
 ) -> dict[str, Any]:
     """Success rate of a fine-tuned actor on ``episodes`` seeded episodes, with a 95% Wilson interval.
 
@@ -261,10 +267,15 @@ def evaluate(
             of all workers (:func:`~rpt_torchrl.policy.batched_policy_env`'s ``device``), while the
             workers render on their CPUs; on the CPU each worker encodes its own frames. Recorded in
             ``results.json``, not a setting of the evaluation. Defaults to ``"auto"`` (CUDA when there is one).
+        skip_unread_frames: with open-loop chunks (no ``temporal_ensemble``), render and encode only
+            the steps a query reads (the last context-length observations before each re-plan:
+            :func:`~rpt_torchrl.policy.frame_schedule_for`); the outcomes are the same, the other
+            steps cost physics only. GIFs then show the rendered steps. ``False`` renders every
+            step (``benchmarks/evaluate.py`` compares the two). Defaults to ``True``.
     """
     from rpt_torchrl.data.format import read_meta
     from rpt_torchrl.device import resolve_device
-    from rpt_torchrl.policy import batched_policy_env, make_policy
+    from rpt_torchrl.policy import batched_policy_env, frame_schedule_for, make_policy
     from rpt_torchrl.train.checkpoint import CHECKPOINT_FILE, load_checkpoint
     from rpt_torchrl.train.finetune import actor_inputs, load_actor
     from rpt_torchrl.vision.checkpoint import sha256_file
@@ -292,6 +303,9 @@ def evaluate(
     check_robot(metas[0], task)
     image_size = metas[0].get("image_size", loaded.get("image_size", 64))
     cameras, context_length = actor_inputs(payload)
+    # an RL agent's env transforms read every step's latents (its base actor ensembles): never skipped
+    schedule = frame_schedule_for(policy, context_length=context_length) if skip_unread_frames and transforms is None \
+        else None
     out = pathlib.Path(out)
     checkpoint_file = pathlib.Path(policy_run)
     checkpoint_file = checkpoint_file / CHECKPOINT_FILE if checkpoint_file.is_dir() else checkpoint_file
@@ -310,7 +324,7 @@ def evaluate(
         env = batched_policy_env(task, num_envs=min(workers, len(missing)), episodes=missing, seed=seed,
                                  parallel=parallel, encoder=vision, context_length=context_length, cameras=cameras,
                                  image_size=image_size, image_mean=loaded["mean"], image_std=loaded["std"],
-                                 env_options=env_options, transforms=transforms,
+                                 env_options=env_options, transforms=transforms, frame_schedule=schedule,
                                  # on the CPU, today's path: the workers encode their own frames side by side
                                  device=device if device.type != "cpu" else None)
         try:
@@ -340,6 +354,8 @@ def evaluate(
         "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
         "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,
         "temporal_ensemble": temporal_ensemble, "exploration": exploration, "encoder": identity, "workers": workers, "device": str(device),
+        "frame_schedule": None if schedule is None else dataclasses.asdict(schedule),
+        "steps_rendered": sum(r.get("rendered", r["steps"]) for r in records),
         "elapsed_s": round(elapsed, 1), "episodes_run": len(missing), "episodes_reused": episodes - len(missing),
         "steps": sum(r["steps"] for r in records),
         "train_demos": len(payload["demos"]["train"]), "per_episode": records, "videos": videos,

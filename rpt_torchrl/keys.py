@@ -28,7 +28,7 @@ from torchrl.data.vla.schema import OBSERVATION_KEY as OBSERVATION
 __all__ = [
     "ACTION_DIM", "ACTION_IS_PAD_KEY", "ACTION_KEY", "CAMERAS", "CHUNK_KEY", "CONTEXT", "CONTEXT_ACTION_KEY",
     "CONTEXT_LATENT_KEY", "CONTEXT_STATE_KEY", "CONTEXT_VALID_KEY", "CONTROL_HZ", "EPISODE_KEY", "IMAGE_KEY",
-    "LATENT_KEY", "OBSERVATION", "PRIVILEGED", "STATE_DIM", "STATE_KEY", "SUCCESS_KEY", "image_key", "read_keys",
+    "LATENT_KEY", "OBSERVATION", "PRIVILEGED", "RENDERED_KEY", "STATE_DIM", "STATE_KEY", "SUCCESS_KEY", "image_key", "read_keys",
 ]
 
 CAMERAS: tuple[str, ...] = ("hand", "left", "right")
@@ -44,6 +44,9 @@ CONTROL_HZ = 10
 # (channels last, as MuJoCo renders and as stored on disk), not the schema's [*B, C, H, W] tensor.
 LATENT_KEY = (OBSERVATION, "latent")
 """Frozen-encoder tokens ``[*B, n_cams, D]``; not in the VLA schema (it has no latent observation)."""
+RENDERED_KEY = (OBSERVATION, "rendered")
+"""bool ``[*B, 1]``: whether this step's camera frames were rendered; present only in an env built with a
+:class:`~rpt_torchrl.envs.frames.FrameSchedule`, whose unread steps hold zero frames (and zero latents)."""
 EPISODE_KEY = "episode"
 """The :class:`~rpt_torchrl.data.EpisodeSeeder` id; ours: the schema has no episode id."""
 SUCCESS_KEY = "success"

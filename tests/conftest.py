@@ -108,3 +108,31 @@ def make_pick_demos(root: pathlib.Path) -> PickDemos:
 def pick_demos(tmp_path) -> PickDemos:
     """The end-to-end tests' start: :func:`make_pick_demos` in ``tmp_path``."""
     return make_pick_demos(tmp_path)
+
+
+def check_frame_schedule(make, cameras, *, steps: int = 10) -> None:
+    """``make(frame_schedule=...)`` (an env factory) renders only the steps a ``FrameSchedule`` names:
+    its specs hold; the rendered frames, the states and the flags are those of rendering every step
+    (the same random actions); the others' frames are zeros."""
+    from torchrl.envs.utils import check_env_specs
+
+    from rpt_torchrl.envs.frames import FrameSchedule
+    from rpt_torchrl.keys import RENDERED_KEY, STATE_KEY, image_key
+
+    schedule = FrameSchedule(interval=4, context=2)
+    check_env_specs(make(frame_schedule=schedule))
+    rollouts = []
+    for frames in (schedule, None):
+        env = make(frame_schedule=frames) if frames is not None else make()
+        torch.manual_seed(0)
+        rollouts.append(env.rollout(steps, break_when_any_done=False))
+        env.close()
+    scheduled, every = rollouts
+    assert RENDERED_KEY not in every.keys(True)
+    flags = [scheduled[RENDERED_KEY].reshape(-1).tolist(), scheduled["next", *RENDERED_KEY].reshape(-1).tolist()]
+    assert flags == [[schedule.renders(t) for t in range(steps)], [schedule.renders(t) for t in range(1, steps + 1)]]
+    assert torch.equal(scheduled["next", *STATE_KEY], every["next", *STATE_KEY])
+    rendered = scheduled["next", *RENDERED_KEY].reshape(-1)
+    for cam in cameras:
+        frames, reference = scheduled["next", *image_key(cam)], every["next", *image_key(cam)]
+        assert torch.equal(frames[rendered], reference[rendered]) and not frames[~rendered].any()

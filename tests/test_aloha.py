@@ -93,6 +93,11 @@ class TestEnv:
             frame = td[image_key(cam)]
             assert frame.shape == (20, 20, 3) and frame.float().std() > 0  # not a blank frame
 
+    def test_a_frame_schedule_renders_only_the_steps_it_names(self, task):
+        from conftest import check_frame_schedule
+
+        check_frame_schedule(functools.partial(make_env, task, cameras=("top",), image_size=24, seed=2), ("top",))
+
     def test_clear_errors(self, task):
         with pytest.raises(ValueError, match="allowed: \\['top', 'angle'"):
             make_env(task, cameras=("hand",))  # a Franka camera

@@ -191,6 +191,22 @@ class TestControl:
         assert widths[4] < 0.005 and widths[-1] > 0.075, widths
 
 
+class TestFrameSchedule:
+    def test_renders_only_the_steps_it_names(self):
+        from conftest import check_frame_schedule
+
+        check_frame_schedule(functools.partial(make_env, "pick", cameras=("hand", "left"), image_size=32, seed=3),
+                             ("hand", "left"))
+
+    def test_bad_schedules_and_the_uncached_cameras_are_refused(self):
+        from rpt_torchrl.envs.frames import FrameSchedule
+
+        with pytest.raises(ValueError, match="interval must be a positive int"):
+            FrameSchedule(interval=0, context=2)
+        with pytest.raises(ValueError, match="frame_schedule needs cache_cameras=True"):
+            make_env("pick", image_size=32, cache_cameras=False, frame_schedule=FrameSchedule(interval=4, context=1))
+
+
 class TestSimulatorCheck:
     def test_tells_the_implicit_step_from_an_explicit_one(self):
         assert sibling_tendon_servo_settles()

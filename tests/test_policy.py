@@ -439,3 +439,50 @@ def test_an_episode_runs_the_same_whichever_worker_runs_it_and_after_whatever_ep
     every = outcomes(4, 2)
     assert len({steps for _, steps in every.values()}) > 1  # layouts differ: lengths tell the episodes apart
     assert outcomes([3, 1], 1) == {1: every[1], 3: every[3]}
+
+
+@pytest.mark.parametrize("interval, context_length", [(8, 3), (4, 1)])
+def test_a_frame_schedule_renders_and_encodes_only_the_steps_the_queries_read(interval, context_length):
+    """Open-loop chunks under a FrameSchedule: the env renders (and the encoder encodes) only the
+    last ``context_length`` observations before each re-plan, and the executed actions, states and
+    the latents the queries read are those of rendering every step, across partial resets."""
+    from rpt_torchrl.envs.frames import FrameSchedule
+    from rpt_torchrl.keys import RENDERED_KEY
+    from rpt_torchrl.policy import frame_schedule_for
+    from rpt_torchrl.vision import ViTEncoder
+
+    torch.manual_seed(0)
+    encoder = ViTEncoder(embed_dim=12, depth=1, num_heads=2, image_size=32, patch_size=16)
+    config = RPTConfig(latent_dim=encoder.latent_dim, hidden_dim=16, num_heads=2, num_blocks=1,
+                       context_length=context_length, cameras=("hand", "left"), chunk_size=8)
+    policy = make_policy(ActionChunkActor(config, chunk_size=8).eval(), chunk_size=8, replan_interval=interval)
+    schedule = frame_schedule_for(policy, context_length=context_length)
+    assert schedule == FrameSchedule(interval=interval, context=context_length)
+    make = functools.partial(batched_policy_env, "pick", num_envs=2, episodes=3, seed=1_000_000, parallel=False,
+                             encoder=encoder, context_length=context_length, cameras=("hand", "left"),
+                             image_size=32, max_steps=11)
+    check_env_specs(make(frame_schedule=schedule))
+    rollouts = {}
+    for frames in (None, schedule):
+        env = make(frame_schedule=frames)
+        with torch.no_grad():
+            rollouts[frames] = env.rollout(26, policy, break_when_any_done=False)
+        env.close()
+    every, scheduled = rollouts[None], rollouts[schedule]
+    assert every["next", "done"].any() and RENDERED_KEY not in every.keys(True)  # episodes restarted within
+    for key in (ACTION_KEY, ("next", *STATE_KEY)):
+        assert torch.equal(scheduled[key], every[key]), key
+    rendered = scheduled["next", *RENDERED_KEY].squeeze(-1)
+    # the observation index within its episode: 0 after a reset, +1 per step
+    index = torch.zeros_like(rendered, dtype=torch.long)
+    for t in range(1, rendered.shape[1] + 1):
+        previous = index[:, t - 2] if t >= 2 else torch.zeros(2, dtype=torch.long)
+        index[:, t - 1] = torch.where(every["next", "done"][:, t - 2].squeeze(-1), 1, previous + 1) if t >= 2 \
+            else torch.ones(2, dtype=torch.long)
+    expected = torch.tensor([[schedule.renders(int(i)) for i in row] for row in index])
+    assert torch.equal(rendered, expected)
+    assert 0 < rendered.float().mean() < 1
+    latents = ("next", *LATENT_KEY)
+    assert torch.equal(scheduled[latents][rendered], every[latents][rendered])
+    assert not scheduled[latents][~rendered].any()  # unread frames: never encoded
+    assert not scheduled["next", "observation", "image", "hand"][~rendered].any()  # ... nor rendered

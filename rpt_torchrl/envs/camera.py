@@ -10,6 +10,8 @@ pixels.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from dm_control.composer.observation import observable
 from dm_control.mujoco import engine
@@ -79,12 +81,19 @@ class CachedMJCFCamera(observable.MJCFCamera):
 
     Args:
         mjcf_element: a ``<camera>`` ``mjcf.Element``.
+
+    Keyword Args:
+        renders: called at each frame; when it answers ``False`` the frame is not rendered and
+            zeros of its shape are returned instead (a task with a
+            :class:`~rpt_torchrl.envs.frames.FrameSchedule`: a frame no query reads).
+            Defaults to ``None`` (every frame is rendered).
         **kwargs: as for ``MJCFCamera`` (``height``, ``width``, ``depth``, ...).
     """
 
-    def __init__(self, mjcf_element, **kwargs) -> None:
+    def __init__(self, mjcf_element, *, renders: Callable[[], bool] | None = None, **kwargs) -> None:
         super().__init__(mjcf_element, **kwargs)
         self._cache = CameraCache()
+        self._renders = renders
 
     def _camera_for(self, physics) -> engine.Camera:
         """The cached camera for ``physics``, rebuilt when what it was built for has changed."""
@@ -93,6 +102,8 @@ class CachedMJCFCamera(observable.MJCFCamera):
 
     def _callable(self, physics):
         def get_observation() -> np.ndarray:
+            if self._renders is not None and not self._renders():
+                return np.zeros(self.array_spec.shape, self.array_spec.dtype)
             return self._cache.render(
                 physics, camera_id=lambda: self._mjcf_element.full_identifier, height=self._height,
                 width=self._width, depth=self._depth, segmentation=self._segmentation,

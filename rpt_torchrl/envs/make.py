@@ -11,7 +11,8 @@ from torchrl.envs import InitTracker, TransformedEnv
 
 from rpt_torchrl.envs import aloha
 from rpt_torchrl.envs.simulator_check import check_simulator
-from rpt_torchrl.keys import ACTION_DIM, CAMERAS, CONTROL_HZ, PRIVILEGED, STATE_DIM, STATE_KEY, SUCCESS_KEY, image_key
+from rpt_torchrl.keys import (ACTION_DIM, CAMERAS, CONTROL_HZ, PRIVILEGED, RENDERED_KEY, STATE_DIM, STATE_KEY,
+                              SUCCESS_KEY, image_key)
 
 if TYPE_CHECKING:
     from rpt_torchrl.envs.wrapper import ComposerWrapper
@@ -133,6 +134,7 @@ def wrap_env(
     key_map = {"state": STATE_KEY, "success": SUCCESS_KEY}
     key_map.update({name: (PRIVILEGED, name) for name in privileged})
     key_map.update({f"image_{cam}": image_key(cam) for cam in cameras})
+    key_map["rendered"] = RENDERED_KEY  # a task with a FrameSchedule says which steps it rendered
     base = wrapper(environment, key_map=key_map, device=device)
     # is_init marks episode starts for policies that keep state (the expert, chunk actors).
     env = TransformedEnv(base, InitTracker())
@@ -189,7 +191,9 @@ def make_env(
             about 0.5 s less per reset with cameras. Pass ``True`` if you edit the task's MJCF
             between episodes.
         **task_kwargs: passed to the composer task (e.g. ``num_cubes`` for pick,
-            ``arm_start_noise``, ``cache_cameras``).
+            ``arm_start_noise``, ``cache_cameras``, ``frame_schedule``: render only the steps an
+            open-loop executor reads, :class:`~rpt_torchrl.envs.frames.FrameSchedule`, with
+            ``("observation", "rendered")`` saying which; the ALOHA tasks take it too).
 
     Returns:
         A :class:`~torchrl.envs.TransformedEnv`: the :class:`~rpt_torchrl.envs.ComposerWrapper`

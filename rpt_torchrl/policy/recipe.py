@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -13,9 +13,12 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, Transform, Transformed
 from torchrl.modules import MultiStepActorWrapper
 
 from rpt_torchrl.data.episodes import EpisodeSeeder
-from rpt_torchrl.keys import CAMERAS, CHUNK_KEY, LATENT_KEY, image_key
+from rpt_torchrl.keys import CAMERAS, CHUNK_KEY, LATENT_KEY, RENDERED_KEY, image_key
 from rpt_torchrl.policy.context import SensorimotorContext
 from rpt_torchrl.policy.ensemble import TemporalEnsembleWrapper
+
+if TYPE_CHECKING:  # importing rpt_torchrl.envs loads dm_control and picks a GL backend: only where envs are made
+    from rpt_torchrl.envs.frames import FrameSchedule
 
 
 def policy_env(
@@ -34,6 +37,7 @@ def policy_env(
     max_steps: int | None = None,
     env_options: Mapping[str, Any] | None = None,
     transforms: Callable[[], Sequence[Transform]] | None = None,
+    frame_schedule: FrameSchedule | None = None,
 ) -> EnvBase:
     """One env as an RPT policy sees it: ``make_env`` + ``LatentVisionTransform`` + ``SensorimotorContext``.
 
@@ -56,6 +60,10 @@ def policy_env(
         env_options: further :func:`~rpt_torchrl.envs.make_env` keyword options (such as
             ``cache_cameras=False``, the old rendering path a benchmark compares against).
             Defaults to ``None``.
+        transforms: makes further transforms appended last (an RL agent's). Defaults to ``None``.
+        frame_schedule: render and encode only the steps an open-loop executor reads
+            (:func:`frame_schedule_for` gives the one of ``make_policy``'s executor); the other
+            steps' latents are zeros, which no query reads. Defaults to ``None`` (every step).
 
     Examples:
         >>> env = policy_env("pick", encoder=None, context_length=4)
@@ -64,9 +72,11 @@ def policy_env(
     """
     env = rendering_env(task, pixels=encoder is not None, cameras=cameras, image_size=image_size,
                         episode_ids=episode_ids, seed=seed, episodes_per_layout=episodes_per_layout,
-                        end_after_success=end_after_success, max_steps=max_steps, env_options=env_options)
+                        end_after_success=end_after_success, max_steps=max_steps, env_options=env_options,
+                        frame_schedule=frame_schedule)
     for transform in policy_transforms(encoder, context_length=context_length, cameras=cameras,
-                                       image_mean=image_mean, image_std=image_std):
+                                       image_mean=image_mean, image_std=image_std,
+                                       frames_scheduled=frame_schedule is not None):
         env.append_transform(transform)
     for transform in transforms() if transforms is not None else ():
         env.append_transform(transform)
@@ -76,31 +86,35 @@ def policy_env(
 def rendering_env(task: str, *, pixels: bool, cameras: Sequence[str] = CAMERAS, image_size: int = 64,
                   episode_ids: Iterable[int] | None = None, seed: int = 0, episodes_per_layout: int = 1,
                   end_after_success: int | None = 1, max_steps: int | None = None,
-                  env_options: Mapping[str, Any] | None = None) -> EnvBase:
+                  env_options: Mapping[str, Any] | None = None,
+                  frame_schedule: FrameSchedule | None = None) -> EnvBase:
     """The env part of :func:`policy_env`: ``make_env`` (rendering ``cameras`` when ``pixels``) and
     the :class:`~rpt_torchrl.data.EpisodeSeeder`; the other arguments are :func:`policy_env`'s."""
     from rpt_torchrl.envs import make_env
 
+    scheduled = {"frame_schedule": frame_schedule} if frame_schedule is not None and pixels else {}
     env = make_env(task, cameras=cameras if pixels else (), image_size=image_size, from_pixels=pixels,
                    seed=seed if episode_ids is None else None, end_after_success=end_after_success,
-                   max_steps=max_steps, **(env_options or {}))
+                   max_steps=max_steps, **scheduled, **(env_options or {}))
     if episode_ids is not None:
         env.append_transform(EpisodeSeeder(episode_ids, seed=seed, episodes_per_layout=episodes_per_layout))
     return env
 
 
 def policy_transforms(encoder: nn.Module | None, *, context_length: int, cameras: Sequence[str] = CAMERAS,
-                      image_mean: Sequence[float] | None = None,
-                      image_std: Sequence[float] | None = None) -> list[Transform]:
+                      image_mean: Sequence[float] | None = None, image_std: Sequence[float] | None = None,
+                      frames_scheduled: bool = False) -> list[Transform]:
     """The observation part of :func:`policy_env`, in its order: the frames' latents
-    (``LatentVisionTransform``, when there is an ``encoder``), then the context window of them
-    (``SensorimotorContext`` reads the latents the first one writes)."""
+    (``LatentVisionTransform``, when there is an ``encoder``; with ``frames_scheduled`` only the
+    frames the env says it rendered, :data:`~rpt_torchrl.keys.RENDERED_KEY`), then the context
+    window of them (``SensorimotorContext`` reads the latents the first one writes)."""
     transforms: list[Transform] = []
     if encoder is not None:
         from rpt_torchrl.vision import LatentVisionTransform
 
         norm = {k: v for k, v in (("mean", image_mean), ("std", image_std)) if v is not None}
-        transforms.append(LatentVisionTransform(encoder, in_keys=[image_key(c) for c in cameras], **norm))
+        transforms.append(LatentVisionTransform(encoder, in_keys=[image_key(c) for c in cameras], **norm,
+                                                rendered_key=RENDERED_KEY if frames_scheduled else None))
     transforms.append(SensorimotorContext(context_length, latent_key=None if encoder is None else LATENT_KEY))
     return transforms
 
@@ -141,6 +155,7 @@ def batched_policy_env(task: str, *, num_envs: int, episodes: int | Sequence[int
         return cls(num_envs, factories, **options)
     observation = {k: kwargs.pop(k) for k in _OBSERVATION_OPTIONS if k in kwargs}
     encoder, transforms = observation.pop("encoder"), observation.pop("transforms", None)
+    observation["frames_scheduled"] = kwargs.get("frame_schedule") is not None
     cameras = kwargs.get("cameras", CAMERAS)
     factories = [functools.partial(rendering_env, task, pixels=encoder is not None,
                                    episode_ids=shares[w], seed=seed, **kwargs)
@@ -171,3 +186,28 @@ def make_policy(actor: TensorDictModuleBase, *, chunk_size: int, replan_interval
         return TemporalEnsembleWrapper(actor, decay=temporal_ensemble)
     return MultiStepActorWrapper(actor, n_steps=chunk_size, chunk_keys=[CHUNK_KEY],
                                  replan_interval=replan_interval or chunk_size)
+
+
+def frame_schedule_for(policy: TensorDictModuleBase, *, context_length: int) -> FrameSchedule | None:
+    """The :class:`~rpt_torchrl.envs.frames.FrameSchedule` of the steps ``policy`` reads, or ``None``
+    when it reads every step (a :class:`TemporalEnsembleWrapper`, ``replan_interval`` 1, or a
+    context at least as long as the replan interval).
+
+    Only ``MultiStepActorWrapper`` queries on a fixed schedule (every ``replan_interval`` steps from
+    each reset); any other policy gets ``None``, so nothing it might read goes unrendered.
+
+    Examples:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torch import nn
+        >>> actor = TensorDictModule(nn.Linear(1, 16 * 8), in_keys=["x"], out_keys=[CHUNK_KEY])
+        >>> frame_schedule_for(make_policy(actor, chunk_size=16), context_length=8)
+        FrameSchedule(interval=16, context=8)
+        >>> frame_schedule_for(make_policy(actor, chunk_size=16, temporal_ensemble=0.01), context_length=8) is None
+        True
+    """
+    if type(policy) is not MultiStepActorWrapper:
+        return None
+    from rpt_torchrl.envs.frames import FrameSchedule
+
+    schedule = FrameSchedule(interval=int(policy.replan_interval), context=int(context_length))
+    return None if schedule.every_step else schedule

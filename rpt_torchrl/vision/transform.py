@@ -69,12 +69,37 @@ class _ResizeImages(_EnvPathMixin, Transform):
 
 
 class _FrozenEncoder(_EnvPathMixin, Transform):
-    """Runs a frozen encoder on normalized images ``[*, C, H, W] -> [*, D]`` under no_grad."""
+    """Runs a frozen encoder on normalized images ``[*, C, H, W] -> [*, D]`` under no_grad.
 
-    def __init__(self, encoder: ViTEncoder, *, in_key: NestedKey, out_key: NestedKey, batch_size: int | None) -> None:
-        super().__init__(in_keys=[in_key], out_keys=[out_key])
+    With a ``rendered_key`` (bool ``[*B, 1]``), only the rows of the batch whose entry is true are
+    encoded; the others' latents are zeros (their frames were never rendered).
+    """
+
+    def __init__(self, encoder: ViTEncoder, *, in_key: NestedKey, out_key: NestedKey, batch_size: int | None,
+                 rendered_key: NestedKey | None = None) -> None:
+        super().__init__(in_keys=[in_key] if rendered_key is None else [in_key, rendered_key], out_keys=[out_key])
         self.encoder = encoder.eval().requires_grad_(False)
         self.batch_size = batch_size
+        self.rendered_key = rendered_key
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.rendered_key is None:
+            return super()._call(next_tensordict)
+        images = next_tensordict.get(self.in_keys[0], None)
+        if images is None:
+            if self.missing_tolerance:
+                return next_tensordict
+            raise KeyError(f"LatentVisionTransform: the stacked frames {self.in_keys[0]} are missing: call the whole "
+                           "transform, whose first step stacks the cameras there.")
+        rendered = next_tensordict.get(self.rendered_key)  # [*B, 1]
+        batch = rendered.shape[:-1]
+        rows = images.reshape(-1, *images.shape[len(batch):])  # [N, n_cams, 3, S, S]
+        keep = rendered.reshape(-1).to(images.device)
+        latents = images.new_zeros(rows.shape[0], *rows.shape[1:-3], self.encoder.latent_dim)
+        if bool(keep.any()):
+            latents[keep] = self._apply_transform(rows[keep])
+        next_tensordict.set(self.out_keys[0], latents.reshape(*batch, *latents.shape[1:]))
+        return next_tensordict
 
     def train(self, mode: bool = True) -> _FrozenEncoder:
         super().train(mode)
@@ -131,6 +156,10 @@ class LatentVisionTransform(Compose):
         std: per-channel std.
         del_keys: drop the images from data and spec (``False`` keeps them untouched).
         batch_size: images per encoder call (``None``: all at once).
+        rendered_key: a bool ``[*B, 1]`` entry saying which rows' frames were rendered (an env
+            with a :class:`~rpt_torchrl.envs.frames.FrameSchedule` writes
+            :data:`~rpt_torchrl.keys.RENDERED_KEY`): only those are encoded, the others' latents
+            are zeros. ``None`` (the default) encodes every row.
 
     .. note:: The latents are not flattened: RPT's tokenizer takes one token per camera.
         To feed a flat vector to an MLP, add ``FlattenObservation(-2, -1, [out_key])``.
@@ -161,6 +190,7 @@ class LatentVisionTransform(Compose):
         std: Sequence[float] = IMAGENET_STD,
         del_keys: bool = False,
         batch_size: int | None = None,
+        rendered_key: NestedKey | None = None,
     ) -> None:
         in_keys = [image_key(c) for c in CAMERAS] if in_keys is None else list(in_keys)
         if not in_keys:
@@ -185,11 +215,12 @@ class LatentVisionTransform(Compose):
                 in_keys=[out_key],
                 standard_normal=True,
             ),
-            _FrozenEncoder(encoder, in_key=out_key, out_key=out_key, batch_size=batch_size),
+            _FrozenEncoder(encoder, in_key=out_key, out_key=out_key, batch_size=batch_size, rendered_key=rendered_key),
         ]
         super().__init__(*transforms)
         self.image_keys = in_keys
         self.out_key = out_key
+        self.rendered_key = rendered_key
         self.image_size = size
         self.mean = tuple(float(m) for m in mean)
         self.std = tuple(float(s) for s in std)

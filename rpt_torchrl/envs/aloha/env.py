@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import torch
 
 from rpt_torchrl.envs.aloha import EPISODE_STEPS, require_gym_aloha
+from rpt_torchrl.envs.frames import FrameSchedule
 from rpt_torchrl.envs.wrapper import ComposerWrapper
 
 _PRIVILEGED_OBSERVABLES = ("object_pos", "object_quat")
@@ -51,6 +52,7 @@ def make_aloha_env(
     max_steps: int | None = None,
     end_after_success: int | None = None,
     render_quality: str = "fast",
+    frame_schedule: FrameSchedule | None = None,
 ):
     """Builds ``aloha_transfer_cube`` or ``aloha_insertion`` as a TorchRL env.
 
@@ -78,6 +80,9 @@ def make_aloha_env(
             steps; ``None`` (the default) runs every episode to its limit, as ACT's demonstrations.
         render_quality: ``"fast"`` (no shadows, no multisampling: ~12 ms a 64 px frame on a CPU)
             or ``"gym_aloha"`` (the MJCF's shadows and 4x multisampling, ~12x slower).
+        frame_schedule: render only the steps an open-loop executor reads
+            (:class:`~rpt_torchrl.envs.frames.FrameSchedule`; ``("observation", "rendered")`` says
+            which). Defaults to ``None`` (every step).
 
     Raises:
         MissingExtraError: gym-aloha is not installed (the message names the install command).
@@ -99,7 +104,7 @@ def make_aloha_env(
     rendered = cameras if from_pixels else ()
     steps = EPISODE_STEPS[task] if max_steps is None else max_steps
     suite_task = JOINT_TASKS[task](cameras=rendered, image_size=image_size, end_after_success=end_after_success,
-                                    render_quality=render_quality)
+                                    render_quality=render_quality, frame_schedule=frame_schedule)
     environment = control_env(task, suite_task, steps=steps)
     return wrap_env(environment, wrapper=SuiteWrapper, task=task, cameras=rendered,
                     privileged=_PRIVILEGED_OBSERVABLES, max_steps=steps, seed=seed, device=device)

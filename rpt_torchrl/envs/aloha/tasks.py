@@ -32,6 +32,7 @@ from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask  # noqa: E402
 from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask  # noqa: E402
 
 from rpt_torchrl.envs.camera import CameraCache  # noqa: E402
+from rpt_torchrl.envs.frames import FrameSchedule  # noqa: E402
 
 OBJECT_JOINTS = {"aloha_transfer_cube": ("red_box_joint",), "aloha_insertion": ("red_peg_joint", "blue_socket_joint")}
 """The free joints of each task's objects, in the order of the privileged observations."""
@@ -89,7 +90,8 @@ class _JointTask:
     task_name: str
 
     def __init__(self, *, cameras: tuple[str, ...] = (), image_size: int = 128,
-                 end_after_success: int | None = None, render_quality: str = "fast", random=None) -> None:
+                 end_after_success: int | None = None, render_quality: str = "fast",
+                 frame_schedule: FrameSchedule | None = None, random=None) -> None:
         if render_quality not in RENDER_QUALITIES:
             raise ValueError(f"render_quality must be one of {list(RENDER_QUALITIES)}; got {render_quality!r}.")
         if end_after_success is not None and (not isinstance(end_after_success, int) or end_after_success < 1):
@@ -101,9 +103,19 @@ class _JointTask:
         self.render_quality = render_quality
         self._render_flags = {} if render_quality == "gym_aloha" else {"shadow": False}
         self._end_after_success = end_after_success
+        self._frame_schedule = frame_schedule
+        self._observation_step = 0  # observations since the reset's: what frame_schedule counts
         self._streak = 0
         self._stage_cache: tuple[float, int] | None = None
         self.layout: np.ndarray | None = None
+
+    def renders_frame(self) -> bool:
+        """Whether the current observation's frames are rendered (always, without a frame schedule)."""
+        return self._frame_schedule is None or self._frame_schedule.renders(self._observation_step)
+
+    def before_step(self, action, physics) -> None:
+        self._observation_step += 1  # the observation this step ends with
+        super().before_step(action, physics)
 
     def initialize_episode(self, physics) -> None:
         # gym-aloha's body, with the layout from our random state instead of its BOX_POSE global.
@@ -114,6 +126,7 @@ class _JointTask:
             _place(physics, self.task_name, self.layout)
         base.Task.initialize_episode(self, physics)
         self._streak = 0
+        self._observation_step = 0
         self._stage_cache = None
 
     def action_spec(self, physics) -> specs.BoundedArray:
@@ -152,9 +165,13 @@ class _JointTask:
         obs["object_quat"] = poses[:, 3:].astype(np.float32)
         obs["success"] = np.array([self.stage(physics) == self.max_reward])
         size = self._image_size
+        renders = self.renders_frame()
         for cam, view in self._views.items():
             obs[f"image_{cam}"] = view.render(physics, camera_id=cam, height=size, width=size,
-                                               render_flag_overrides=self._render_flags)
+                                               render_flag_overrides=self._render_flags) if renders else \
+                np.zeros((size, size, 3), np.uint8)
+        if self._frame_schedule is not None and self._views:
+            obs["rendered"] = np.array([renders])
         return obs
 
 
@@ -169,6 +186,9 @@ class AlohaTransferCube(_JointTask, TransferCubeTask):
         render_quality: ``"fast"`` (the default): no shadows and no multisampling, ~12 ms a
             64 px frame on a CPU; ``"gym_aloha"``: the MJCF's 4096 px shadow map and 4x
             multisampling, ~150 ms a frame (12x) for a look closer to ACT's images.
+        frame_schedule: render only the steps an open-loop executor reads
+            (:class:`~rpt_torchrl.envs.frames.FrameSchedule`); the others' frames are zeros and the
+            observation ``rendered`` says which. ``None`` (the default) renders every step.
         random: seed or ``RandomState`` of the layouts (the wrapper reseeds it per episode).
     """
 

@@ -13,6 +13,7 @@ from dm_env import specs
 
 from rpt_torchrl.envs.arena import TableArena
 from rpt_torchrl.envs.camera import CachedMJCFCamera
+from rpt_torchrl.envs.frames import FrameSchedule
 from rpt_torchrl.envs.props import Prop
 from rpt_torchrl.envs.robot import (
     GRIPPER_OPEN,
@@ -84,6 +85,9 @@ class FrankaTask(composer.Task, abc.ABC):
         cache_cameras: render each camera through one reused ``engine.Camera``
             (:class:`~rpt_torchrl.envs.camera.CachedMJCFCamera`, ~40% faster per frame, same
             pixels); ``False`` builds one per frame as ``MJCFCamera`` does (for benchmarks).
+        frame_schedule: render only the steps an open-loop executor reads
+            (:class:`~rpt_torchrl.envs.frames.FrameSchedule`); the others' frames are zeros and the
+            observable ``rendered`` says which. Needs ``cache_cameras``. ``None`` renders every step.
     """
 
     def __init__(
@@ -95,9 +99,15 @@ class FrankaTask(composer.Task, abc.ABC):
         arm_start_noise: float = 0.1,
         end_after_success: int | None = None,
         cache_cameras: bool = True,
+        frame_schedule: FrameSchedule | None = None,
     ) -> None:
         if end_after_success is not None and end_after_success < 1:
             raise ValueError(f"end_after_success must be >= 1 or None; got {end_after_success}.")
+        if frame_schedule is not None and not cache_cameras:
+            raise ValueError("frame_schedule needs cache_cameras=True (the cached cameras are the ones that can "
+                             "skip a frame): drop one of the two.")
+        self._frame_schedule = frame_schedule
+        self._observation_step = 0  # observations since the reset's: what frame_schedule counts
         self._end_after_success = end_after_success
         self._success_streak = 0
         self._arena = TableArena(render_size=image_size)
@@ -164,13 +174,20 @@ class FrankaTask(composer.Task, abc.ABC):
             "success": observable.Generic(lambda p: np.array([self.is_success(p)], dtype=bool)),
         }
         camera_observable = CachedMJCFCamera if self._cache_cameras else observable.MJCFCamera
+        gate = {} if self._frame_schedule is None else {"renders": self.renders_frame}
         for cam in self._cameras:
             obs[f"image_{cam}"] = camera_observable(
-                self._camera_element(cam), height=self._image_size, width=self._image_size
+                self._camera_element(cam), height=self._image_size, width=self._image_size, **gate
             )
+        if self._frame_schedule is not None and self._cameras:
+            obs["rendered"] = observable.Generic(lambda p: np.array([self.renders_frame()], dtype=bool))
         for item in obs.values():
             item.enabled = True
         return obs
+
+    def renders_frame(self) -> bool:
+        """Whether the current observation's frames are rendered (always, without a frame schedule)."""
+        return self._frame_schedule is None or self._frame_schedule.renders(self._observation_step)
 
     def object_half_extents(self) -> np.ndarray:
         """[N, 3] bounding half-extents of each object in its own frame."""
@@ -185,6 +202,7 @@ class FrankaTask(composer.Task, abc.ABC):
         )
 
     def before_step(self, physics, action, random_state):
+        self._observation_step += 1  # the observation this step ends with
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (8,) or not np.all(np.isfinite(action)):
             raise ValueError(
@@ -254,6 +272,7 @@ class FrankaTask(composer.Task, abc.ABC):
             physics.bind(obj.geom).rgba = (*rgb, 1.0)
         self._state_cache = None
         self._success_streak = 0
+        self._observation_step = 0
         self._initial_object_pos = self.scene_state(physics).object_pos.copy()
 
     @abc.abstractmethod
