@@ -235,6 +235,32 @@ def test_the_encoder_in_the_parent_process_sees_what_each_worker_sees():
         torch.testing.assert_close(parent[key], worker[key], msg=str(key))
 
 
+def test_the_encoder_in_the_parent_process_reads_the_frame_schedule_of_the_workers():
+    """The same with a FrameSchedule: the workers render only the scheduled steps, the parent's
+    LatentVisionTransform encodes only those, and the latents equal the workers' own."""
+    from rpt_torchrl.envs.frames import FrameSchedule
+    from rpt_torchrl.keys import LATENT_KEY, RENDERED_KEY
+    from rpt_torchrl.policy import batched_policy_env
+    from rpt_torchrl.vision import ViTEncoder
+
+    torch.manual_seed(0)
+    encoder = ViTEncoder(embed_dim=16, depth=1, num_heads=2, image_size=32, patch_size=16)
+    make = functools.partial(batched_policy_env, "pick", num_envs=2, episodes=2, seed=0, parallel=False,
+                             encoder=encoder, context_length=3, cameras=("hand",), image_size=32, max_steps=5,
+                             frame_schedule=FrameSchedule(interval=4, context=1))
+    rollouts = []
+    for device in (None, torch.device("cpu")):
+        env = make(device=device)
+        torch.manual_seed(1)
+        rollouts.append(env.rollout(8, break_when_any_done=False))
+        env.close()
+    worker, parent = rollouts
+    rendered = worker["next", *RENDERED_KEY].squeeze(-1)
+    assert rendered.tolist() == [[False, False, False, True, False, False, False, False]] * 2  # reset after step 5
+    torch.testing.assert_close(parent["next", *LATENT_KEY], worker["next", *LATENT_KEY])
+    assert worker["next", *LATENT_KEY][rendered].abs().sum() > 0 and not worker["next", *LATENT_KEY][~rendered].any()
+
+
 # -- checkpoints across devices -----------------------------------------------------------------
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA machine reads cuda:0 files anyway")
