@@ -138,7 +138,7 @@ def test_evaluation_resumes_and_extends_with_the_outcomes_of_a_fresh_one(tmp_pat
     ones, on other workers, and ends with the per-episode outcomes of one uninterrupted run."""
     import rpt_torchrl.data.shards as shards
     from rpt_torchrl.cli import main
-    from rpt_torchrl.evaluate import EPISODES_DIR, evaluate
+    from rpt_torchrl.evaluate import EPISODES_DIR, adopt_earlier_results, evaluate
 
     encoded = pick_demos.encode("franka")
     assert main(["finetune", "--data", str(encoded), "--init", "scratch", "--epochs", "1", "--batch-size",
@@ -182,8 +182,12 @@ def test_evaluation_resumes_and_extends_with_the_outcomes_of_a_fresh_one(tmp_pat
     earlier = {k: v for k, v in fresh.items() if k not in ("episodes_run", "episodes_reused")}
     (tmp_path / "fresh" / "results.json").write_text(json.dumps(earlier))
     checkpoint = tmp_path / "bc" / "checkpoint.pt"
-    os.utime(checkpoint, (checkpoint.stat().st_atime, (tmp_path / "fresh" / "results.json").stat().st_mtime + 10))
-    assert evaluate(tmp_path / "bc", episodes=4, out=tmp_path / "fresh", **args)["episodes_run"] == 4  # retrained since
+    trained = (checkpoint.stat().st_atime, checkpoint.stat().st_mtime)
+    os.utime(checkpoint, (trained[0], (tmp_path / "fresh" / "results.json").stat().st_mtime + 10))
+    identity = {"checkpoint_sha256": "-", **{k: fresh[k] for k in ("task", "seed", "replan_interval",
+                                                                    "temporal_ensemble", "exploration")}}
+    assert adopt_earlier_results(tmp_path / "fresh", identity, checkpoint=checkpoint) == 0  # retrained since
+    os.utime(checkpoint, trained)
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "results.json").write_text(json.dumps(earlier))
     adopted = evaluate(tmp_path / "bc", episodes=4, out=tmp_path / "old", **args)
