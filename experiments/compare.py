@@ -7,13 +7,26 @@ with a two-level bootstrap interval over seeds and layouts
 difference of two arms with a paired bootstrap interval that draws the layouts once for both
 (:func:`~rpt_torchrl.stats.paired_difference`). A difference is *established* when its 95%
 interval excludes 0.
+
+As a script it compares evaluations that already ran, arm by arm on the layouts they share, and
+writes the same ``table.md`` / ``table.json`` as the experiment scripts. ``NAME=DIR`` names one
+evaluation (``rpt-torchrl evaluate --out DIR``); ``DIR,DIR`` are training seeds of one arm on the
+same layouts; ``DIR+DIR`` joins evaluations of consecutive layouts (``--seed 1000000 --episodes
+400``, then ``--seed 1000400``) into one. Each arm's rows are keyed by their layouts, so one call
+can compare fresh layouts and the pooled ones side by side:
+
+    python experiments/compare.py --reference before --results results/x \
+        --arm before=runs/b_fresh --arm after=runs/a_fresh \
+        --arm before=runs/b_first+runs/b_fresh --arm after=runs/a_first+runs/a_fresh
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 import shlex
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -21,7 +34,9 @@ import numpy as np
 
 from rpt_torchrl.stats import hierarchical_bootstrap, newcombe_difference, paired_difference, wilson_interval
 
-from grid import save_rate_figure, write_table_files  # noqa: E402  (experiments/ is on sys.path: scripts import it so)
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+
+from grid import run_script, save_rate_figure, write_table_files  # noqa: E402
 
 
 def outcomes(evaluations: Sequence[pathlib.Path]) -> np.ndarray | None:
@@ -37,14 +52,36 @@ def outcomes(evaluations: Sequence[pathlib.Path]) -> np.ndarray | None:
     for path in evaluations:
         if not path.exists():
             return None
-        result = json.loads(path.read_text())
-        bases.add(result["seed"])
-        flags.append([bool(r["success"]) for r in sorted(result["per_episode"], key=lambda r: r["episode"])])
+        seed, found = layout_flags(path)
+        bases.add(seed)
+        flags.append(found)
     if len(bases) > 1:
         raise ValueError(f"evaluations {[str(p) for p in evaluations]} start from different seeds {sorted(bases)}: "
                          "evaluate every arm on the same --seed.")
     episodes = min(len(f) for f in flags)
     return np.array([f[:episodes] for f in flags], dtype=bool)
+
+
+def layout_flags(path: pathlib.Path) -> tuple[int, list[bool]]:
+    """The first evaluation seed of one ``results.json`` and its success flags, episode ``e`` at index ``e``."""
+    result = json.loads(path.read_text())
+    return result["seed"], [bool(r["success"]) for r in sorted(result["per_episode"], key=lambda r: r["episode"])]
+
+
+def joined_flags(paths: Sequence[pathlib.Path]) -> tuple[int, list[bool]]:
+    """:func:`layout_flags` of evaluations of consecutive layouts, joined into one run of layouts.
+
+    Raises:
+        ValueError: an evaluation does not start where the one before it ends.
+    """
+    first, flags = layout_flags(paths[0])
+    for path in paths[1:]:
+        seed, more = layout_flags(path)
+        if seed != first + len(flags):
+            raise ValueError(f"{path} starts at layout {seed}, not {first + len(flags)} where the evaluation before "
+                             "it ends: join only consecutive layouts (--seed of each = the one before's + --episodes).")
+        flags += more
+    return first, flags
 
 
 def point_flags(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "eval") -> dict[Any, np.ndarray]:
@@ -154,3 +191,61 @@ def plot_comparison(path: pathlib.Path, rows: Sequence[dict[str, Any]], *, x_nam
     ticks = sorted({r[x_name] for r in rows})
     ax.set_xticks(ticks, [str(t) for t in ticks])
     save_rate_figure(fig, ax, path, xlabel=xlabel, title=title, legend=True)
+
+
+def _evaluation_file(text: str) -> pathlib.Path:
+    path = pathlib.Path(text)
+    path = path if path.name == "results.json" else path / "results.json"
+    if not path.exists():
+        raise ValueError(f"--arm: no evaluation at {path}: give an `rpt-torchrl evaluate --out` directory.")
+    return path
+
+
+def arm_flags(spec: str) -> tuple[str, str, np.ndarray]:
+    """``NAME=DIR[+DIR...][,DIR[+DIR...]...]`` → ``(name, layouts, [S, E] flags)``; ``layouts`` reads ``first..last``.
+
+    Raises:
+        ValueError: ``spec`` lacks ``NAME=``, or its seeds' evaluations start at different layouts.
+    """
+    name, sep, runs = spec.partition("=")
+    if not sep or not name or not runs:
+        raise ValueError(f"--arm {spec!r}: write NAME=DIR (DIR,DIR for training seeds; DIR+DIR for consecutive layouts).")
+    seeds = [joined_flags([_evaluation_file(p) for p in run.split("+")]) for run in runs.split(",")]
+    firsts = {first for first, _ in seeds}
+    if len(firsts) > 1:
+        raise ValueError(f"--arm {name}: its seeds start at layouts {sorted(firsts)}: evaluate every seed on the same "
+                         "--seed.")
+    episodes = min(len(flags) for _, flags in seeds)
+    first = firsts.pop()
+    return name, f"{first}..{first + episodes - 1}", np.array([f[:episodes] for _, f in seeds], dtype=bool)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--arm", action="append", required=True, metavar="NAME=DIR",
+                        help="an arm's evaluation(s): DIR,DIR training seeds; DIR+DIR consecutive layouts (repeatable)")
+    parser.add_argument("--reference", required=True, help="the arm every other arm is compared with")
+    parser.add_argument("--results", required=True, help="where table.md and table.json go")
+    parser.add_argument("--title", default="Arms compared on shared layouts")
+    parser.add_argument("--notes", default="", help="a paragraph after the tables")
+    args = parser.parse_args()
+    flags, arms, layouts = {}, [], []
+    for spec in args.arm:
+        name, span, found = arm_flags(spec)
+        if (name, span) in flags:
+            parser.error(f"--arm {name} is given twice on layouts {span}: give each arm once per set of layouts.")
+        flags[name, span] = found
+        arms += [name] if name not in arms else []
+        layouts += [span] if span not in layouts else []
+    if args.reference not in arms:
+        parser.error(f"--reference {args.reference!r} is none of the arms {arms}: name one of them.")
+    from rpt_torchrl.pipeline import machine_description
+
+    write_comparison(pathlib.Path(args.results), title=args.title, x_name="layouts", flags=flags, arms=arms,
+                     xs=layouts, reference=args.reference, argv=["python", *sys.argv], machine=machine_description(),
+                     notes=args.notes)
+    print((pathlib.Path(args.results) / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    sys.exit(run_script(main))

@@ -256,3 +256,34 @@ def test_a_saved_point_is_restored_and_not_run_again(tmp_path):
     steps = grid.finetune_steps(data=["d"], init="scratch", run=fresh, task="pick", episodes=25, epochs=3,
                                 eval_episodes=70)
     assert all(step.finished() for step in steps)
+
+
+def test_the_comparison_script_joins_consecutive_layouts_and_keys_rows_by_them(tmp_path, monkeypatch, capsys):
+    def evaluation(name, flags, seed):
+        return _evaluation(tmp_path / name / "results.json", flags, seed=seed).parent
+
+    def run(*argv):
+        monkeypatch.setattr(sys, "argv", ["compare.py", "--reference", "after", *argv])
+        return grid.run_script(compare.main)
+
+    before_first = evaluation("bf", [0] * 30 + [1] * 10, 1_000_000)
+    before_fresh = evaluation("bn", [0] * 30 + [1] * 10, 1_000_040)
+    after_first = evaluation("af", [1] * 40, 1_000_000)
+    after_fresh = evaluation("an", [1] * 10 + [0] * 30, 1_000_040)
+    out = tmp_path / "table"
+    assert run("--results", str(out), "--arm", f"before={before_fresh}", "--arm", f"after={after_fresh}",
+               "--arm", f"before={before_first}+{before_fresh}", "--arm", f"after={after_first}+{after_fresh}") == 0
+    table = json.loads((out / "table.json").read_text())
+    rows = {(r["arm"], r["layouts"]): r["successes"] for r in table["rows"]}
+    assert rows == {("before", "1000040..1000079"): 10, ("after", "1000040..1000079"): 10,
+                    ("before", "1000000..1000079"): 20, ("after", "1000000..1000079"): 50}
+    diffs = {d["layouts"]: d for d in table["differences"]}
+    assert diffs["1000040..1000079"]["difference"] == 0 and not diffs["1000040..1000079"]["established"]
+    assert diffs["1000000..1000079"]["established"] and diffs["1000000..1000079"]["arms"] == "after - before"
+    capsys.readouterr()
+    # layouts that do not follow on are refused in one line, naming the fix, and nothing is written
+    assert run("--results", str(tmp_path / "t2"), "--arm", f"before={before_fresh}+{before_first}",
+               "--arm", f"after={after_fresh}") == 1
+    err = capsys.readouterr().err
+    assert "join only consecutive layouts" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "t2").exists()
