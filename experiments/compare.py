@@ -149,7 +149,8 @@ def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: d
     for r in rows:
         low, high = r["ci95"]
         per_seed = ", ".join(f"{100 * p:.0f}%" for p in r["per_seed"])
-        lines.append(f"| {r[x_name]} | {r['arm']} | {r['successes']}/{r['episodes']} ({r['seeds']} seeds) | "
+        seeds = f"{r['seeds']} seed" + ("s" if r["seeds"] != 1 else "")
+        lines.append(f"| {r[x_name]} | {r['arm']} | {r['successes']}/{r['episodes']} ({seeds}) | "
                      f"{r['rate']:.1%} | {low:.1%}–{high:.1%} | {per_seed} |")
     if diffs:
         lines += ["", f"Differences to `{reference}` in points (paired bootstrap on the shared layouts; Newcombe's "
@@ -195,9 +196,10 @@ def plot_comparison(path: pathlib.Path, rows: Sequence[dict[str, Any]], *, x_nam
 
 def _evaluation_file(text: str) -> pathlib.Path:
     path = pathlib.Path(text)
-    path = path if path.name == "results.json" else path / "results.json"
+    path = path if path.is_file() else path / "results.json"
     if not path.exists():
-        raise ValueError(f"--arm: no evaluation at {path}: give an `rpt-torchrl evaluate --out` directory.")
+        raise ValueError(f"--arm: no evaluation at {path}: give an `rpt-torchrl evaluate --out` directory or its "
+                         "results.json (a copy kept under results/ will do).")
     return path
 
 

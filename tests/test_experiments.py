@@ -272,7 +272,7 @@ def test_the_comparison_script_joins_consecutive_layouts_and_keys_rows_by_them(t
     after_fresh = evaluation("an", [1] * 10 + [0] * 30, 1_000_040)
     out = tmp_path / "table"
     assert run("--results", str(out), "--arm", f"before={before_fresh}", "--arm", f"after={after_fresh}",
-               "--arm", f"before={before_first}+{before_fresh}", "--arm", f"after={after_first}+{after_fresh}") == 0
+               "--arm", f"before={before_first}+{before_fresh}", "--arm", f"after={after_first / 'results.json'}+{after_fresh}") == 0  # a dir or its file
     table = json.loads((out / "table.json").read_text())
     rows = {(r["arm"], r["layouts"]): r["successes"] for r in table["rows"]}
     assert rows == {("before", "1000040..1000079"): 10, ("after", "1000040..1000079"): 10,
