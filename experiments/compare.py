@@ -15,7 +15,7 @@ same layouts; ``DIR+DIR`` joins evaluations of consecutive layouts (``--seed 100
 400``, then ``--seed 1000400``) into one. Each arm's rows are keyed by their layouts, so one call
 can compare fresh layouts and the pooled ones side by side:
 
-    python experiments/compare.py --reference before --results results/x \
+    python experiments/compare.py --reference after --results results/x \
         --arm before=runs/b_fresh --arm after=runs/a_fresh \
         --arm before=runs/b_first+runs/b_fresh --arm after=runs/a_first+runs/a_fresh
 """
@@ -203,8 +203,8 @@ def _evaluation_file(text: str) -> pathlib.Path:
     return path
 
 
-def arm_flags(spec: str) -> tuple[str, str, np.ndarray]:
-    """``NAME=DIR[+DIR...][,DIR[+DIR...]...]`` → ``(name, layouts, [S, E] flags)``; ``layouts`` reads ``first..last``.
+def arm_flags(spec: str) -> tuple[str, int, np.ndarray]:
+    """``NAME=DIR[+DIR...][,DIR[+DIR...]...]`` → ``(name, first layout, [S, E] flags)``.
 
     Raises:
         ValueError: ``spec`` lacks ``NAME=``, or its seeds' evaluations start at different layouts.
@@ -218,8 +218,7 @@ def arm_flags(spec: str) -> tuple[str, str, np.ndarray]:
         raise ValueError(f"--arm {name}: its seeds start at layouts {sorted(firsts)}: evaluate every seed on the same "
                          "--seed.")
     episodes = min(len(flags) for _, flags in seeds)
-    first = firsts.pop()
-    return name, f"{first}..{first + episodes - 1}", np.array([f[:episodes] for _, f in seeds], dtype=bool)
+    return name, firsts.pop(), np.array([f[:episodes] for _, f in seeds], dtype=bool)
 
 
 def main() -> None:
@@ -231,14 +230,21 @@ def main() -> None:
     parser.add_argument("--title", default="Arms compared on shared layouts")
     parser.add_argument("--notes", default="", help="a paragraph after the tables")
     args = parser.parse_args()
-    flags, arms, layouts = {}, [], []
+    found: dict[tuple[str, int], np.ndarray] = {}
+    arms: list[str] = []
     for spec in args.arm:
-        name, span, found = arm_flags(spec)
-        if (name, span) in flags:
-            parser.error(f"--arm {name} is given twice on layouts {span}: give each arm once per set of layouts.")
-        flags[name, span] = found
+        name, first, arm = arm_flags(spec)
+        if (name, first) in found:
+            parser.error(f"--arm {name} is given twice from layout {first}: give each arm once per set of layouts.")
+        found[name, first] = arm
         arms += [name] if name not in arms else []
-        layouts += [span] if span not in layouts else []
+    # arms starting at the same layout are compared on the layouts all of them ran
+    flags, layouts = {}, []
+    for first in dict.fromkeys(first for _, first in found):
+        episodes = min(arm.shape[1] for (_, f), arm in found.items() if f == first)
+        span = f"{first}..{first + episodes - 1}"
+        layouts.append(span)
+        flags.update({(name, span): arm[:, :episodes] for (name, f), arm in found.items() if f == first})
     if args.reference not in arms:
         parser.error(f"--reference {args.reference!r} is none of the arms {arms}: name one of them.")
     from rpt_torchrl.pipeline import machine_description

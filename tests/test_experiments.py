@@ -269,7 +269,7 @@ def test_the_comparison_script_joins_consecutive_layouts_and_keys_rows_by_them(t
     before_first = evaluation("bf", [0] * 30 + [1] * 10, 1_000_000)
     before_fresh = evaluation("bn", [0] * 30 + [1] * 10, 1_000_040)
     after_first = evaluation("af", [1] * 40, 1_000_000)
-    after_fresh = evaluation("an", [1] * 10 + [0] * 30, 1_000_040)
+    after_fresh = evaluation("an", [1] * 10 + [0] * 30 + [1] * 5, 1_000_040)  # 5 layouts more: left out
     out = tmp_path / "table"
     assert run("--results", str(out), "--arm", f"before={before_fresh}", "--arm", f"after={after_fresh}",
                "--arm", f"before={before_first}+{before_fresh}", "--arm", f"after={after_first / 'results.json'}+{after_fresh}") == 0  # a dir or its file
