@@ -128,7 +128,8 @@ def main() -> None:
             notes=f"Published on the same simulation:\n\n{published}\n\nOurs: cameras {', '.join(args.cameras)} at "
                   f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of 16 actions "
                   f"with temporal ensembling (0.01), 400-step episodes, training seeds "
-                  f"{', '.join(map(str, args.seeds))}.")
+                  f"{', '.join(map(str, args.seeds))}.",
+            encoders=compare.point_encoders(runs))
 
 
 if __name__ == "__main__":

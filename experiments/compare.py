@@ -84,6 +84,24 @@ def joined_flags(paths: Sequence[pathlib.Path]) -> tuple[int, list[bool]]:
     return first, flags
 
 
+def encoder_digest(path: pathlib.Path) -> str:
+    """The first 8 hex digits of the sha256 of the frozen encoder one evaluation's policy read
+    (its ``results.json`` ``encoder.sha256``); ``"?"`` where it records none.
+
+    Every arm reads the base run's encoder, so equal digests say two points share a base run's
+    latents; a point kept from an earlier base run (another machine or session) differs.
+    """
+    encoder = json.loads(path.read_text()).get("encoder") or {}
+    return str(encoder.get("sha256", "?"))[:8]
+
+
+def point_encoders(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "eval") -> dict[Any, list[str]]:
+    """:func:`encoder_digest` of every seed of each point that :func:`point_flags` keeps."""
+    return {key: [encoder_digest(run / eval_dir / "results.json") for run in point_runs]
+            for key, point_runs in runs.items()
+            if all((run / eval_dir / "results.json").exists() for run in point_runs)}
+
+
 def point_flags(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "eval") -> dict[Any, np.ndarray]:
     """:func:`outcomes` of every point whose seeds' runs (``runs[key]``) have all been evaluated
     (``<run>/<eval_dir>/results.json``); points still missing an evaluation are left out."""
@@ -119,50 +137,77 @@ def difference(flags_a: np.ndarray, flags_b: np.ndarray) -> dict[str, Any]:
             "established": bool(low > 0 or high < 0)}
 
 
+def _shared_seeds(shared: Sequence[bool]) -> str:
+    """``all``, ``none`` or the seeds (by position) on which both arms read the same encoder."""
+    if all(shared):
+        return "all"
+    kept = [str(i) for i, same in enumerate(shared) if same]
+    return f"seeds {', '.join(kept)} only" if kept else "none"
+
+
 def _percent(x: float) -> str:
     return f"{100 * x:+.1f}" if x else "0.0"
 
 
 def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: dict[tuple[str, Any], np.ndarray],
                      arms: Sequence[str], xs: Sequence[Any], reference: str, argv: Sequence[str],
-                     machine: str, commands: Sequence[str] = (), notes: str = "") -> dict[str, Any]:
+                     machine: str, commands: Sequence[str] = (), notes: str = "",
+                     encoders: dict[tuple[str, Any], Sequence[str]] | None = None) -> dict[str, Any]:
     """``table.md`` and ``table.json``: each arm's pooled rate per ``x``, and every arm's difference to ``reference``.
 
     ``flags[(arm, x)]`` is that point's ``[S, E]`` array; a point missing from it is listed as
-    not measured. Returns what ``table.json`` holds.
+    not measured. ``encoders[(arm, x)]``, where given, is each seed's :func:`encoder_digest`: the
+    table then shows which base run's latents every seed read, and which compared seeds did not
+    share one. Returns what ``table.json`` holds.
     """
+    encoders = encoders or {}
     rows, diffs = [], []
     for x in xs:
         for arm in arms:
             if (arm, x) in flags:
-                rows.append({"arm": arm, x_name: x, **summarize(flags[arm, x])})
+                rows.append({"arm": arm, x_name: x, **summarize(flags[arm, x]),
+                             **({"encoders": list(encoders[arm, x])} if (arm, x) in encoders else {})})
         if (reference, x) in flags:
             for arm in arms:
                 if arm != reference and (arm, x) in flags:
+                    shared = ({"shared_encoder": [a == b for a, b in zip(encoders[reference, x], encoders[arm, x])]}
+                              if (reference, x) in encoders and (arm, x) in encoders else {})
                     diffs.append({x_name: x, "arms": f"{reference} - {arm}",
-                                  **difference(flags[reference, x], flags[arm, x])})
+                                  **difference(flags[reference, x], flags[arm, x]), **shared})
     missing = [f"{arm} at {x_name} {x}" for x in xs for arm in arms if (arm, x) not in flags]
     lines = [f"# {title}", "", f"`{shlex.join(argv)}`", "", f"Machine: {machine}.", "",
              "Each point pools its training seeds, every seed evaluated on the same layouts; intervals are 95%: "
              "a two-level bootstrap over seeds and layouts (Wilson's for a single seed).", "",
-             f"| {x_name} | arm | success | rate | 95% CI | per seed |", "| --- | --- | --- | --- | --- | --- |"]
+             f"| {x_name} | arm | success | rate | 95% CI | per seed |" + (" encoder per seed |" if encoders else ""),
+             "| --- | --- | --- | --- | --- | --- |" + (" --- |" if encoders else "")]
     for r in rows:
         low, high = r["ci95"]
         per_seed = ", ".join(f"{100 * p:.0f}%" for p in r["per_seed"])
         seeds = f"{r['seeds']} seed" + ("s" if r["seeds"] != 1 else "")
         lines.append(f"| {r[x_name]} | {r['arm']} | {r['successes']}/{r['episodes']} ({seeds}) | "
-                     f"{r['rate']:.1%} | {low:.1%}–{high:.1%} | {per_seed} |")
+                     f"{r['rate']:.1%} | {low:.1%}–{high:.1%} | {per_seed} |"
+                     + (f" {', '.join(r.get('encoders', ['?']))} |" if encoders else ""))
+    if encoders:
+        lines += ["", "Encoder per seed: the first 8 hex digits of the sha256 of the frozen encoder that seed's policy "
+                  "read (its `results.json`); one encoder and the pre-training on its latents make one base run, so a "
+                  "point kept from an earlier base run (another session's machine) shows another digest."]
     if diffs:
         lines += ["", f"Differences to `{reference}` in points (paired bootstrap on the shared layouts; Newcombe's "
-                  "interval, which ignores the pairing, beside it). *Established*: the interval excludes 0.", "",
-                  f"| {x_name} | difference | points | 95% CI | Newcombe 95% CI | established |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "interval, which ignores the pairing, beside it). *Established*: the interval excludes 0."
+                  + (" *Same encoder*: the seeds (counted from 0 in the order of the training seeds) on which both arms "
+                     "read the same base run's latents."
+                     if encoders else ""), "",
+                  f"| {x_name} | difference | points | 95% CI | Newcombe 95% CI | established |"
+                  + (" same encoder |" if encoders else ""),
+                  "| --- | --- | --- | --- | --- | --- |" + (" --- |" if encoders else "")]
         for d in diffs:
             low, high = d["ci95"]
             n_low, n_high = d["newcombe_ci95"]
             lines.append(f"| {d[x_name]} | {d['arms']} | {_percent(d['difference'])} | {_percent(low)} to "
                          f"{_percent(high)} | {_percent(n_low)} to {_percent(n_high)} | "
-                         f"{'**yes**' if d['established'] else 'no'} |")
+                         f"{'**yes**' if d['established'] else 'no'} |"
+                         + (f" {_shared_seeds(d['shared_encoder'])} |" if "shared_encoder" in d else
+                            (" ? |" if encoders else "")))
     table = {"title": title, "command": shlex.join(argv), "machine": machine, "rows": rows, "differences": diffs,
              "not_measured": missing}
     write_table_files(results, lines, table, notes=notes, missing=missing, commands=commands)
@@ -203,8 +248,8 @@ def _evaluation_file(text: str) -> pathlib.Path:
     return path
 
 
-def arm_flags(spec: str) -> tuple[str, int, np.ndarray]:
-    """``NAME=DIR[+DIR...][,DIR[+DIR...]...]`` → ``(name, first layout, [S, E] flags)``.
+def arm_flags(spec: str) -> tuple[str, int, np.ndarray, list[str]]:
+    """``NAME=DIR[+DIR...][,DIR[+DIR...]...]`` → ``(name, first layout, [S, E] flags, encoder per seed)``.
 
     Raises:
         ValueError: ``spec`` lacks ``NAME=``, or its seeds' evaluations start at different layouts.
@@ -212,13 +257,15 @@ def arm_flags(spec: str) -> tuple[str, int, np.ndarray]:
     name, sep, runs = spec.partition("=")
     if not sep or not name or not runs:
         raise ValueError(f"--arm {spec!r}: write NAME=DIR (DIR,DIR for training seeds; DIR+DIR for consecutive layouts).")
-    seeds = [joined_flags([_evaluation_file(p) for p in run.split("+")]) for run in runs.split(",")]
+    files = [[_evaluation_file(p) for p in run.split("+")] for run in runs.split(",")]
+    seeds = [joined_flags(seed_files) for seed_files in files]
     firsts = {first for first, _ in seeds}
     if len(firsts) > 1:
         raise ValueError(f"--arm {name}: its seeds start at layouts {sorted(firsts)}: evaluate every seed on the same "
                          "--seed.")
     episodes = min(len(flags) for _, flags in seeds)
-    return name, firsts.pop(), np.array([f[:episodes] for _, f in seeds], dtype=bool)
+    encoders = [encoder_digest(seed_files[0]) for seed_files in files]
+    return name, firsts.pop(), np.array([f[:episodes] for _, f in seeds], dtype=bool), encoders
 
 
 def main() -> None:
@@ -231,27 +278,29 @@ def main() -> None:
     parser.add_argument("--notes", default="", help="a paragraph after the tables")
     args = parser.parse_args()
     found: dict[tuple[str, int], np.ndarray] = {}
+    found_encoders: dict[tuple[str, int], list[str]] = {}
     arms: list[str] = []
     for spec in args.arm:
-        name, first, arm = arm_flags(spec)
+        name, first, arm, arm_encoders = arm_flags(spec)
         if (name, first) in found:
             parser.error(f"--arm {name} is given twice from layout {first}: give each arm once per set of layouts.")
-        found[name, first] = arm
+        found[name, first], found_encoders[name, first] = arm, arm_encoders
         arms += [name] if name not in arms else []
     # arms starting at the same layout are compared on the layouts all of them ran
-    flags, layouts = {}, []
+    flags, encoders, layouts = {}, {}, []
     for first in dict.fromkeys(first for _, first in found):
         episodes = min(arm.shape[1] for (_, f), arm in found.items() if f == first)
         span = f"{first}..{first + episodes - 1}"
         layouts.append(span)
         flags.update({(name, span): arm[:, :episodes] for (name, f), arm in found.items() if f == first})
+        encoders.update({(name, span): found_encoders[name, f] for (name, f) in found if f == first})
     if args.reference not in arms:
         parser.error(f"--reference {args.reference!r} is none of the arms {arms}: name one of them.")
     from rpt_torchrl.pipeline import machine_description
 
     write_comparison(pathlib.Path(args.results), title=args.title, x_name="layouts", flags=flags, arms=arms,
                      xs=layouts, reference=args.reference, argv=["python", *sys.argv], machine=machine_description(),
-                     notes=args.notes)
+                     notes=args.notes, encoders=encoders)
     print((pathlib.Path(args.results) / "table.md").read_text())
 
 

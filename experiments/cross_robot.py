@@ -127,7 +127,8 @@ def main() -> None:
         notes=f"Pre-training data: aloha = ALOHA insertion ({args.aloha_episodes} episodes); franka = "
               f"{', '.join(args.franka_tasks)} ({args.franka_episodes} each); both = all of them. One MAE encoder over every "
               f"dataset's frames; fine-tuning epochs scaled to equal gradient steps ({args.epochs} at "
-              f"{max(args.demos)} demos); training seeds {', '.join(map(str, args.seeds))}.")
+              f"{max(args.demos)} demos); training seeds {', '.join(map(str, args.seeds))}.",
+        encoders=compare.point_encoders(runs))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=args.inits,
                             xlabel="fine-tuning demonstrations", title="ALOHA transfer cube: pre-training across robots")
     print((results / "table.md").read_text())

@@ -104,7 +104,8 @@ def main() -> None:
               f"({args.epochs} at {max(args.demos)} demos); evaluation seeds 1000000.. (unseen layouts)."
               + (f" Diffusion arm: {' '.join(args.diffusion_config)}." if args.diffusion_config else "")
               + (f" {label['diffusion']}: the diffusion arm at {args.diffusion_budget}x those gradient steps."
-                 if args.diffusion_budget > 1 and "diffusion" in label else ""))
+                 if args.diffusion_budget > 1 and "diffusion" in label else ""),
+        encoders=compare.point_encoders(runs))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=arms,
                             xlabel="fine-tuning demonstrations", title=f"{args.task}: success vs demonstrations")
     print((results / "table.md").read_text())

@@ -193,10 +193,11 @@ def test_tables_and_plots_get_the_usual_mode(tmp_path):
 import compare  # noqa: E402
 
 
-def _evaluation(path: pathlib.Path, flags, seed=1_000_000):
+def _evaluation(path: pathlib.Path, flags, seed=1_000_000, encoder=None):
     path.parent.mkdir(parents=True, exist_ok=True)
     records = [{"episode": e, "success": bool(f)} for e, f in enumerate(flags)]
-    path.write_text(json.dumps({"seed": seed, "per_episode": records[::-1]}))  # order on disk does not matter
+    path.write_text(json.dumps({"seed": seed, "per_episode": records[::-1],  # order on disk does not matter
+                                **({"encoder": {"sha256": encoder}} if encoder else {})}))
     return path
 
 
@@ -233,6 +234,27 @@ def test_a_comparison_pools_seeds_and_names_established_differences(tmp_path):
     compare.plot_comparison(tmp_path / "p.png", table["rows"], x_name="demos", arms=["rpt", "scratch"],
                             xlabel="demos", title="t")
     assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_a_comparison_says_which_seeds_read_another_base_runs_encoder(tmp_path):
+    # points kept from an earlier base run (another session's encoder) are shown, never silently pooled as one base
+    runs = {}
+    for arm, digests in {"rpt": ["aaaa1111", "aaaa1111"], "scratch": ["bbbb2222", "aaaa1111"]}.items():
+        for seed, digest in enumerate(digests):
+            run = tmp_path / "work" / f"{arm}_25_seed{seed}"
+            _evaluation(run / "eval" / "results.json", [1, 0, 1], encoder=digest + "0" * 56)
+            runs.setdefault((arm, 25), []).append(run)
+    runs["act", 25] = [tmp_path / "work" / "act_25"]  # not evaluated yet: no encoder, no row
+    encoders = compare.point_encoders(runs)
+    assert encoders == {("rpt", 25): ["aaaa1111"] * 2, ("scratch", 25): ["bbbb2222", "aaaa1111"]}
+    table = compare.write_comparison(
+        tmp_path / "t", title="t", x_name="demos", flags=compare.point_flags(runs), arms=["rpt", "scratch", "act"],
+        xs=[25], reference="rpt", argv=["x.py"], machine="m", encoders=encoders)
+    assert table["differences"][0]["shared_encoder"] == [False, True]
+    text = (tmp_path / "t" / "table.md").read_text()
+    assert "| 25 | scratch | 4/6 (2 seeds) | 66.7% |" in text and "| bbbb2222, aaaa1111 |" in text
+    assert text.rstrip().count("| seeds 1 only |") == 1
+    assert compare.encoder_digest(_evaluation(tmp_path / "old.json", [1])) == "?"  # from before encoders were kept
 
 
 def test_finetune_steps_of_a_peer_arm(tmp_path):
