@@ -27,7 +27,7 @@ from rpt_torchrl.vision import (
     pretrain_mae,
     save_encoder,
 )
-from rpt_torchrl.vision.checkpoint import arch_from_filename, clean_state_dict
+from rpt_torchrl.vision.checkpoint import arch_from_filename, clean_state_dict, sha256_file
 
 TINY = {"embed_dim": 32, "depth": 2, "num_heads": 2, "image_size": 32, "patch_size": 8}
 
@@ -354,6 +354,8 @@ class TestMAE:
         assert resumed["finished"] and resumed["losses"] == full["losses"]
         a, b = (torch.load(tmp_path / f"{n}.pt", weights_only=True)["model"] for n in "ab")
         assert all(torch.equal(a[k], b[k]) for k in a)
+        # the same weights make the same file (no wall time in it): its digest, which evaluations record, names them
+        assert sha256_file(tmp_path / "a.pt") == sha256_file(tmp_path / "b.pt")
         with pytest.raises(ValueError, match="--resume"):
             pretrain_mae([pick_dataset], tmp_path / "b.pt", config, progress=False, run_dir=tmp_path / "run_b")
 

@@ -351,15 +351,16 @@ def save_loss_curve(losses: Sequence[float], path: str | os.PathLike, *, title: 
     return path
 
 
-def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], seconds: float,
-            device: torch.device) -> dict[str, Any]:
+def _source(frames: FrameSampler, config: MAEConfig, losses: list[float], device: torch.device) -> dict[str, Any]:
+    # No wall time here: the file is then a function of the data, the config and the arithmetic alone, so
+    # its digest (what evaluations and tables record) names the weights; a rebuild that trains the same
+    # weights writes the same bytes. The time is in the run's summary and the pipeline's timings.
     return {
         "method": "mae",
         "datasets": frames.sources,
         "config": dataclasses.asdict(config),
         "steps_done": len(losses),
         "losses": list(losses),
-        "seconds": seconds,
         "device": str(device),
     }
 
@@ -466,7 +467,7 @@ def pretrain_mae(
         if callback is not None:
             callback(done - 1, trainer.history["train"][-1][1])
         if config.save_every and done % config.save_every == 0 and done < config.steps:
-            save_encoder(out, encoder, source=_source(frames, config, losses(), trainer.elapsed, device))
+            save_encoder(out, encoder, source=_source(frames, config, losses(), device))
             logger.info("MAE: step %d, loss %.4f; wrote %s", done, trainer.history["train"][-1][1], out)
 
     def load_state(state: dict[str, Any]) -> None:
@@ -489,7 +490,7 @@ def pretrain_mae(
     seconds = trainer.elapsed
     curve = losses()
     save_encoder(out, encoder.eval(), mean=IMAGENET_MEAN, std=IMAGENET_STD,
-                 source=_source(frames, config, curve, seconds, device))
+                 source=_source(frames, config, curve, device))
     png = save_loss_curve(curve, out.with_suffix(".loss.png"),
                           title=f"MAE {config.arch} depth {encoder.arch.depth}, {config.image_size}px/{config.patch_size}, batch {config.batch_size}")
     logger.info("MAE: loss %.4f -> %.4f in %.0f s; wrote %s and %s", curve[0], curve[-1], seconds, out, png)
