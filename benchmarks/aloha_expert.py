@@ -17,11 +17,10 @@ import shlex
 import sys
 import time
 
-from common import cpu_model
-
 from rpt_torchrl.atomic import write_json_atomic, write_text_atomic
 from rpt_torchrl.envs import make_env
 from rpt_torchrl.expert.aloha import AlohaExpert
+from rpt_torchrl.machine import cpu_description
 from rpt_torchrl.stats import wilson_interval
 
 
@@ -64,13 +63,13 @@ def main() -> None:
                 f"{low:.1%}–{high:.1%} | {row['mocap_successes']}/{args.episodes} | {row['seconds_per_episode']:.2f} |")
         lines.append(line)
         print(line, flush=True)
-    footer = ["", f"Command: `{command}`", f"Machine: {cpu_model()} (state only, no rendering)."]
+    footer = ["", f"Command: `{command}`", f"Machine: {cpu_description()} (state only, no rendering)."]
     print("\n".join(footer))
     if args.out:
         out = pathlib.Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "table.md", "\n".join(lines + footer) + "\n")
-        write_json_atomic(out / "table.json", {"command": command, "machine": cpu_model(), "rows": rows})
+        write_json_atomic(out / "table.json", {"command": command, "machine": cpu_description(), "rows": rows})
 
 
 if __name__ == "__main__":

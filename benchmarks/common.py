@@ -1,8 +1,8 @@
-"""What the benchmark scripts share: a timer and the CPU's name (printed beside every absolute figure)."""
+"""What the benchmark scripts share: a timer. (The CPU's name beside every absolute figure is
+:func:`rpt_torchrl.machine.cpu_description`, the one the results files record.)"""
 
 from __future__ import annotations
 
-import subprocess
 import time
 from collections.abc import Callable
 
@@ -15,13 +15,3 @@ def timed(fn: Callable[[], object], repeats: int) -> float:
     for _ in range(repeats):
         fn()
     return (time.perf_counter() - start) / repeats * 1e3
-
-
-def cpu_model() -> str:
-    """``lscpu``'s model name (``"unknown CPU"`` where there is no ``lscpu``)."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
-                "unknown CPU")

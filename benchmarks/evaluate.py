@@ -35,9 +35,10 @@ from tensordict import TensorDict
 from rpt_torchrl.envs import make_env
 from rpt_torchrl.expert import ScriptedExpert
 from rpt_torchrl.keys import CAMERAS, image_key
+from rpt_torchrl.machine import cpu_description
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from common import cpu_model, timed  # noqa: E402
+from common import timed  # noqa: E402
 
 CAMERAS_3 = tuple(CAMERAS)
 IMAGE_SIZE = 64
@@ -147,7 +148,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     # Load from other processes slows everything here, torch's threads most (they wait on each other).
-    print(f"# {cpu_model()}, {os.cpu_count()} CPUs (load {os.getloadavg()[0]:.1f}); torch {torch.__version__}, "
+    print(f"# {cpu_description()}, {os.cpu_count()} CPUs (load {os.getloadavg()[0]:.1f}); torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; task {args.task}, {args.episodes} episodes per path, {IMAGE_SIZE} px")
     if os.getloadavg()[0] > 0.5 and torch.get_num_threads() > 1:
         print("# other processes are busy: torch's threads then wait on each other (the ViT can be 10x slower); "

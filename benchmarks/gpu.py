@@ -34,8 +34,10 @@ from collections.abc import Callable
 
 import torch
 
+from rpt_torchrl.machine import cpu_description
+
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from common import cpu_model, timed  # noqa: E402
+from common import timed  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,7 +284,7 @@ def main() -> int:
     s = SMOKE if args.smoke else full_sizes()
     b = Bench(device, 1 if args.smoke else args.repeats)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU (smoke run)"
-    print(f"# {name}; host {cpu_model()}; torch {torch.__version__}; repeats {b.repeats}")
+    print(f"# {name}; host {cpu_description()}; torch {torch.__version__}; repeats {b.repeats}")
 
     mae = {p: measure_mae(b, s, bf16=p == "bf16") for p in ("bf16", "fp32")}
     encoding = measure_encoding(b, s)

@@ -16,15 +16,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import pathlib
-import sys
 import time
 
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from common import cpu_model  # noqa: E402
+from rpt_torchrl.machine import cpu_description
 
 
 def _timed_method(owner, name: str, totals: dict[str, float], label: str) -> None:
@@ -112,7 +109,7 @@ def main() -> None:
     update_s = (time.perf_counter() - start) / updates
     env.close()
 
-    print(f"CPU: {cpu_model()}; torch threads {torch.get_num_threads()}; {args.task}, {len(cameras)} cameras at "
+    print(f"CPU: {cpu_description()}; torch threads {torch.get_num_threads()}; {args.task}, {len(cameras)} cameras at "
           f"{image_size} px, actor hidden {actor.config.hidden_dim} x {actor.config.num_blocks} blocks, "
           f"context {context}, chunk {actor.chunk_size}")
     print(f"{args.steps} env steps in {elapsed:.1f} s: {args.steps / elapsed:.1f} steps/s in one process")

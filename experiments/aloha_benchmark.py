@@ -95,7 +95,7 @@ def main() -> None:
     prep = prep_jobs(args, work)
     for job in prep:  # each needs the ones before it (the encoder needs both tasks' data)
         grid.run_jobs([job], parallel=1, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     for task in args.tasks:
         task_work, task_results = work / task, results / task
@@ -129,7 +129,7 @@ def main() -> None:
                   f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of 16 actions "
                   f"with temporal ensembling (0.01), 400-step episodes, training seeds "
                   f"{', '.join(map(str, args.seeds))}.",
-            encoders=compare.point_encoders(runs))
+            encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
 
 
 if __name__ == "__main__":

@@ -102,6 +102,21 @@ def point_encoders(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "
             if all((run / eval_dir / "results.json").exists() for run in point_runs)}
 
 
+def point_machines(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "eval") -> list[str]:
+    """The machines the evaluations of ``runs`` ran on (their ``results.json`` ``machine``), each once,
+    in order of first appearance; ``"not recorded"`` stands for evaluations written before it was.
+
+    A table pooling points from several sessions names them all, not only the machine that wrote it.
+    """
+    seen: dict[str, None] = {}
+    for point_runs in runs.values():
+        for run in point_runs:
+            path = run / eval_dir / "results.json"
+            if path.exists():
+                seen.setdefault(json.loads(path.read_text()).get("machine") or "not recorded", None)
+    return list(seen)
+
+
 def point_flags(runs: dict[Any, Sequence[pathlib.Path]], *, eval_dir: str = "eval") -> dict[Any, np.ndarray]:
     """:func:`outcomes` of every point whose seeds' runs (``runs[key]``) have all been evaluated
     (``<run>/<eval_dir>/results.json``); points still missing an evaluation are left out."""
@@ -152,13 +167,15 @@ def _percent(x: float) -> str:
 def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: dict[tuple[str, Any], np.ndarray],
                      arms: Sequence[str], xs: Sequence[Any], reference: str, argv: Sequence[str],
                      machine: str, commands: Sequence[str] = (), notes: str = "",
-                     encoders: dict[tuple[str, Any], Sequence[str]] | None = None) -> dict[str, Any]:
+                     encoders: dict[tuple[str, Any], Sequence[str]] | None = None,
+                     measured_on: Sequence[str] = ()) -> dict[str, Any]:
     """``table.md`` and ``table.json``: each arm's pooled rate per ``x``, and every arm's difference to ``reference``.
 
     ``flags[(arm, x)]`` is that point's ``[S, E]`` array; a point missing from it is listed as
     not measured. ``encoders[(arm, x)]``, where given, is each seed's :func:`encoder_digest`: the
     table then shows which base run's latents every seed read, and which compared seeds did not
-    share one. Returns what ``table.json`` holds.
+    share one. ``machine`` is the machine writing the table; ``measured_on``, where given, the
+    machines its points' evaluations ran on (:func:`point_machines`). Returns what ``table.json`` holds.
     """
     encoders = encoders or {}
     rows, diffs = [], []
@@ -176,6 +193,8 @@ def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: d
                                   **difference(flags[reference, x], flags[arm, x]), **shared})
     missing = [f"{arm} at {x_name} {x}" for x in xs for arm in arms if (arm, x) not in flags]
     lines = [f"# {title}", "", f"`{shlex.join(argv)}`", "", f"Machine: {machine}.", "",
+             *([f"Evaluations measured on (each point's `results.json`): {'; '.join(measured_on)}.", ""]
+               if measured_on else []),
              "Each point pools its training seeds, every seed evaluated on the same layouts; intervals are 95%: "
              "a two-level bootstrap over seeds and layouts (Wilson's for a single seed).", "",
              f"| {x_name} | arm | success | rate | 95% CI | per seed |" + (" encoder per seed |" if encoders else ""),
@@ -209,7 +228,7 @@ def write_comparison(results: pathlib.Path, *, title: str, x_name: str, flags: d
                          + (f" {_shared_seeds(d['shared_encoder'])} |" if "shared_encoder" in d else
                             (" ? |" if encoders else "")))
     table = {"title": title, "command": shlex.join(argv), "machine": machine, "rows": rows, "differences": diffs,
-             "not_measured": missing}
+             "not_measured": missing, **({"measured_on": list(measured_on)} if measured_on else {})}
     write_table_files(results, lines, table, notes=notes, missing=missing, commands=commands)
     return table
 
@@ -296,7 +315,7 @@ def main() -> None:
         encoders.update({(name, span): found_encoders[name, f] for (name, f) in found if f == first})
     if args.reference not in arms:
         parser.error(f"--reference {args.reference!r} is none of the arms {arms}: name one of them.")
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     write_comparison(pathlib.Path(args.results), title=args.title, x_name="layouts", flags=flags, arms=arms,
                      xs=layouts, reference=args.reference, argv=["python", *sys.argv], machine=machine_description(),

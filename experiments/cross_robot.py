@@ -117,7 +117,7 @@ def main() -> None:
     if args.dry_run:
         return
     flags = compare.point_flags(runs)
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     argv = grid.script_argv()
     table = compare.write_comparison(
@@ -128,7 +128,7 @@ def main() -> None:
               f"{', '.join(args.franka_tasks)} ({args.franka_episodes} each); both = all of them. One MAE encoder over every "
               f"dataset's frames; fine-tuning epochs scaled to equal gradient steps ({args.epochs} at "
               f"{max(args.demos)} demos); training seeds {', '.join(map(str, args.seeds))}.",
-        encoders=compare.point_encoders(runs))
+        encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=args.inits,
                             xlabel="fine-tuning demonstrations", title="ALOHA transfer cube: pre-training across robots")
     print((results / "table.md").read_text())

@@ -68,7 +68,7 @@ def write_table(results: pathlib.Path, rows: list[dict], *, payload: dict, train
                 held_out: int, windows: int, total_windows: int) -> list[str]:
     """Writes ``table.md`` and ``table.json`` (atomically) for the rows scored so far; returns the lines."""
     from rpt_torchrl.atomic import write_json_atomic, write_text_atomic
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     argv = ["python", *sys.argv]
     lines = ["# Diffusion arm: reverse chain vs held-out BC loss", "", f"`{shlex.join(argv)}`", "",

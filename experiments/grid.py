@@ -278,7 +278,7 @@ def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[J
     jobs = [*prep, *(job for job, _ in points)]
     missing = [job.name for job, row in points if row is None]
     rows = [row for _, row in points if row is not None]
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     results.mkdir(parents=True, exist_ok=True)
     header = [*columns, "success", "rate", "95% CI", "val BC loss", "fine-tune steps"]

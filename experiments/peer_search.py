@@ -118,7 +118,7 @@ def main() -> None:
 
 def write_table(results: pathlib.Path, rows: list[dict], chosen: dict[str, str], success: dict, args) -> None:
     from rpt_torchrl.atomic import write_json_atomic, write_text_atomic
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     argv = grid.script_argv()
     lines = [f"# Peer hyper-parameter search on {args.task} ({args.demos} demos, {args.epochs} epochs, seed 0)", "",

@@ -183,7 +183,7 @@ def main() -> None:
 
 
 def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     flags, rows, diffs, costs = {}, [], [], []
     method = "RL" if args.algorithm == "ppo" else "self-imitation"

@@ -92,7 +92,7 @@ def main() -> None:
     if args.dry_run:
         return
     flags = compare.point_flags(runs)
-    from rpt_torchrl.pipeline import machine_description
+    from rpt_torchrl.machine import machine_description
 
     argv = grid.script_argv()
     arms = [label[arm] for arm in args.arms]
@@ -105,7 +105,7 @@ def main() -> None:
               + (f" Diffusion arm: {' '.join(args.diffusion_config)}." if args.diffusion_config else "")
               + (f" {label['diffusion']}: the diffusion arm at {args.diffusion_budget}x those gradient steps."
                  if args.diffusion_budget > 1 and "diffusion" in label else ""),
-        encoders=compare.point_encoders(runs))
+        encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=arms,
                             xlabel="fine-tuning demonstrations", title=f"{args.task}: success vs demonstrations")
     print((results / "table.md").read_text())

@@ -18,6 +18,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.keys import CAMERAS, EPISODE_KEY, RENDERED_KEY, SUCCESS_KEY, image_key
+from rpt_torchrl.machine import machine_description
 from rpt_torchrl.stats import wilson_interval
 
 log = logging.getLogger(__name__)
@@ -354,6 +355,7 @@ def evaluate(
         "success_rate": successes / max(1, len(records)), "ci95": [low, high], "seed": seed,
         "seeds": [seed, seed + episodes - 1], "replan_interval": replan_interval or actor.chunk_size,
         "temporal_ensemble": temporal_ensemble, "exploration": exploration, "encoder": identity, "workers": workers, "device": str(device),
+        "machine": machine_description(),  # a table pooling several sessions' points names each one's machine
         "frame_schedule": None if schedule is None else dataclasses.asdict(schedule),
         "steps_rendered": sum(r.get("rendered", r["steps"]) for r in records),
         "elapsed_s": round(elapsed, 1), "episodes_run": len(missing), "episodes_reused": episodes - len(missing),

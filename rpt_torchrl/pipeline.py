@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from rpt_torchrl.identity import check_identity
+from rpt_torchrl.machine import machine_description
 
 if TYPE_CHECKING:  # torch loads on the first run, not when the command line is built
     import torch
@@ -407,18 +408,6 @@ def write_report(report: dict[str, Any], out: str | pathlib.Path) -> None:
     save_figure_atomic(success_figure(report), out / "success.png")
     write_json_atomic(out / "report.json", report)
     write_text_atomic(out / "report.md", _markdown(report))
-
-
-def machine_description() -> str:
-    """One line naming the machine a result was measured on (CPU count, accelerator, versions)."""
-    import os
-    import platform
-
-    import torch
-
-    accelerator = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return (f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, {accelerator}, "
-            f"Python {platform.python_version()}, torch {torch.__version__}")
 
 
 _MAE_FIELDS_ADDED_LATER = {"norm_pix_loss": True}

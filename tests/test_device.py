@@ -168,6 +168,11 @@ def test_training_runs_record_their_device_outside_their_identity(synthetic_enco
                        train_config=tiny_train(), progress=False, device="cpu")
     assert summary["device"] == "cpu" and json.loads((tmp_path / "ft" / "summary.json").read_text())["device"] == "cpu"
     assert not _json_mentions_device(load_checkpoint(tmp_path / "ft")["identity"])
+    # the machine is recorded beside the device, and is no more part of the identity than it is
+    from rpt_torchrl.machine import machine_description
+
+    assert summary["machine"] == machine_description()
+    assert "machine" not in json.dumps(load_checkpoint(tmp_path / "ft")["identity"], default=str)
 
 
 def write_image_dataset(path: pathlib.Path, *, episodes: int = 2, length: int = 6, size: int = 32) -> pathlib.Path:

@@ -257,6 +257,26 @@ def test_a_comparison_says_which_seeds_read_another_base_runs_encoder(tmp_path):
     assert compare.encoder_digest(_evaluation(tmp_path / "old.json", [1])) == "?"  # from before encoders were kept
 
 
+def test_a_pooled_comparison_names_every_machine_its_points_ran_on(tmp_path):
+    runs = {}
+    for seed, machine in enumerate(["cpu a, mujoco 4.0.1", None, "cpu a, mujoco 4.0.1", "cpu b, mujoco 4.0.1"]):
+        run = tmp_path / "work" / f"rpt_25_seed{seed}"
+        path = _evaluation(run / "eval" / "results.json", [1, 0, 1])
+        if machine:  # seed 1 is an evaluation written before results.json recorded its machine
+            path.write_text(json.dumps({**json.loads(path.read_text()), "machine": machine}))
+        runs.setdefault(("rpt", 25), []).append(run)
+    runs["scratch", 25] = [tmp_path / "work" / "scratch_25"]  # not evaluated yet: not counted
+    machines = compare.point_machines(runs)
+    assert machines == ["cpu a, mujoco 4.0.1", "not recorded", "cpu b, mujoco 4.0.1"]
+    table = compare.write_comparison(tmp_path / "t", title="t", x_name="demos", flags=compare.point_flags(runs),
+                                     arms=["rpt"], xs=[25], reference="rpt", argv=["x.py"], machine="the writer",
+                                     measured_on=machines)
+    assert table["measured_on"] == machines and table["machine"] == "the writer"
+    text = (tmp_path / "t" / "table.md").read_text()
+    assert ("Evaluations measured on (each point's `results.json`): cpu a, mujoco 4.0.1; not recorded; "
+            "cpu b, mujoco 4.0.1.") in text
+
+
 def test_finetune_steps_of_a_peer_arm(tmp_path):
     (fine,) = grid.finetune_steps(data=["d"], init="scratch", run=tmp_path / "r", task="pick", episodes=5, epochs=3,
                                   eval_episodes=0, method="act", seed=2, config=["kl_weight=1"], lr=1e-3)

@@ -115,6 +115,9 @@ def test_collect_encode_finetune_evaluate(tmp_path, monkeypatch, pick_demos):
     assert result["episodes"] == 3 and 0 <= result["ci95"][0] <= result["success_rate"] <= result["ci95"][1]
     assert [r["seed"] for r in result["per_episode"]] == [1_000_000, 1_000_001, 1_000_002]
     assert result["encoder"]["sha256"]
+    from rpt_torchrl.machine import machine_description
+
+    assert result["machine"] == machine_description()  # pooled tables name each point's machine from it
     first_success = next((r["episode"] for r in result["per_episode"] if r["success"]), None)
     gif = f"episode_{first_success:04d}_success.gif" if first_success is not None else "episode_0000_failure.gif"
     assert [pathlib.Path(v).name for v in result["videos"]] == [gif] and (tmp_path / "ev" / gif).exists()

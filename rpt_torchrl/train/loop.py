@@ -25,6 +25,7 @@ from torch import nn
 
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.identity import check_identity
+from rpt_torchrl.machine import machine_description
 from rpt_torchrl.train.checkpoint import (
     CHECKPOINT_FILE,
     CHECKPOINT_FORMAT,
@@ -432,6 +433,7 @@ class Trainer:
             "final_train_loss": history["train"][-1][1] if history["train"] else None,
             "validation": history["val"][-1] if history["val"] else None,
             "device": str(self.dist_info.device),  # how the run went, not part of its identity
+            "machine": machine_description(),  # its CPU's extensions and the simulator's release change the run
         }
         # Written when the run finishes; a later call on a finished run leaves it (and its time) alone.
         if (self.out is not None and self.dist_info.is_main and summary["finished"]
