@@ -286,7 +286,8 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
         import os
 
         threads = max(1, (os.cpu_count() or 1) // side_by_side)
-        with concurrent.futures.ProcessPoolExecutor(side_by_side, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with concurrent.futures.ProcessPoolExecutor(side_by_side, mp_context=multiprocessing.get_context("spawn"),
+                                                    initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(run_arm, **job, progress=False, threads=threads, workers=1): name
                        for name, job in jobs.items()}
             for future in concurrent.futures.as_completed(futures):
@@ -335,6 +336,32 @@ def timed_stage(name: str, directory: pathlib.Path, settings: dict[str, Any],
     done, result = run_stage(name, directory, settings, fn)
     seconds = read_stage_record(directory)["seconds"] if done else round(time.perf_counter() - start, 1)
     return {"seconds": seconds, "skipped": done}, result
+
+
+def exit_with_parent(parent: int, *, poll_s: float = 1.0) -> None:
+    """Ends this process once ``parent`` has (a process pool's initializer).
+
+    A pool's workers outlive a pipeline stopped by ``kill`` (SIGTERM or SIGKILL; Ctrl-C reaches the
+    whole process group) and go on training and evaluating into its ``--out`` unseen, beside the
+    next run there. A daemon thread polls the parent's pid and exits within ``poll_s`` seconds;
+    a stopped arm resumes from its last checkpoint like any other stage.
+
+    Args:
+        parent: the pid of the process that must stay alive (the pipeline's ``os.getpid()``).
+
+    Keyword Args:
+        poll_s: seconds between checks. Defaults to ``1.0``.
+    """
+    import os
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        log.warning("the pipeline (pid %d) has stopped: this arm's process %d stops too", parent, os.getpid())
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: int, model, train,

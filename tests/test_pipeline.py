@@ -6,6 +6,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -476,3 +477,41 @@ def test_self_imitation_experiment_on_the_tiny_run(tiny_run, tmp_path):
     assert {p.name for p in (ran["results"] / "pick" / "points" / "rpt").iterdir()} == {
         "before.json", "after.json", "bc_summary.json", "rollouts.json", "imitation_summary.json",
         "after_2.json", "rollouts_2.json", "imitation_2_summary.json"}
+
+
+POOL_SCRIPT = """
+import concurrent.futures, multiprocessing, os, time
+from rpt_torchrl.pipeline import exit_with_parent
+if __name__ == "__main__":
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+        print(pool.submit(os.getpid).result(), flush=True)
+        pool.submit(time.sleep, 120).result()
+"""
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie waiting to be reaped counts as ended)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_an_arm_process_stops_when_the_pipeline_is_killed(tmp_path):
+    # a pipeline stopped by `kill` must not leave its side-by-side arms training into --out
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        assert _running(worker)
+        parent.kill()
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 20
+        while _running(worker) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _running(worker), "the pool's worker outlived its parent"
+    finally:
+        parent.kill()
