@@ -55,6 +55,22 @@ def _version(distribution: str) -> str:
         return "not installed"
 
 
+def accelerator_description() -> str:
+    """The first CUDA device's name, or ``"no GPU"``.
+
+    Recording the machine never fails a finished run: a CUDA that reports itself available but
+    cannot name its device (a driver mismatch; a test's stand-in) reads ``"an unnamed CUDA device"``.
+    """
+    import torch
+
+    if not torch.cuda.is_available():
+        return "no GPU"
+    try:
+        return torch.cuda.get_device_name(0)
+    except Exception:  # noqa: BLE001 -- whatever the driver raises, the record must still be written
+        return "an unnamed CUDA device"
+
+
 def machine_description() -> str:
     """One line naming the machine: OS, CPU and its vector extensions, cores, accelerator, versions.
 
@@ -65,7 +81,6 @@ def machine_description() -> str:
     """
     import torch
 
-    accelerator = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     return (f"{platform.system()} {platform.machine()}, {cpu_description()}, {os.cpu_count()} CPU cores, "
-            f"{accelerator}, Python {platform.python_version()}, torch {torch.__version__}, "
+            f"{accelerator_description()}, Python {platform.python_version()}, torch {torch.__version__}, "
             f"mujoco {_version('mujoco')}, dm-control {_version('dm-control')}")

@@ -32,3 +32,18 @@ def test_the_machine_line_names_cores_and_the_simulators_release():
     assert f"mujoco {importlib.metadata.version('mujoco')}" in line
     assert f"dm-control {importlib.metadata.version('dm-control')}" in line
     assert cpu_description() in line
+
+
+def test_a_cuda_that_cannot_name_its_device_does_not_fail_the_record(monkeypatch):
+    import torch
+
+    from rpt_torchrl.machine import accelerator_description
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # as tests that fake CUDA generators do
+
+    def unnamed(device=None):
+        raise RuntimeError("no CUDA driver")
+
+    monkeypatch.setattr(torch.cuda, "get_device_name", unnamed)
+    assert accelerator_description() == "an unnamed CUDA device"
+    assert "an unnamed CUDA device" in machine_description()
