@@ -6,6 +6,11 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 
 import torch  # noqa: E402,F401  -- before any Mesa load, as the package itself does.
 
+# Under pytest-xdist (`-n auto`, one worker per core) each worker gets its share of the cores:
+# torch's default of every core per process would oversubscribe the machine by the worker count.
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
 import dataclasses  # noqa: E402
 import pathlib  # noqa: E402
 
