@@ -116,7 +116,7 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
                    episodes: int, epochs: int, eval_episodes: int, trainable: str = "all",
                    config: Sequence[str] = (), workers: int = 1, temporal_ensemble: float | None = None,
                    mask_past: Sequence[str] = (), method: str = "rpt", seed: int = 0,
-                   lr: float | None = None) -> list[Step]:
+                   lr: float | None = None, ema: float | None = None) -> list[Step]:
     """Fine-tune (resuming a stopped run) then evaluate on ``eval_episodes`` unseen layouts (none if 0).
 
     ``method`` ``"act"`` / ``"diffusion"``: a peer (``init`` and ``trainable`` do not apply;
@@ -128,6 +128,8 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
             "--epochs", str(epochs), "--seed", str(seed), "--out", str(run / "finetune"), "--threads", "1", "--quiet"]
     if lr is not None:
         fine += ["--lr", str(lr)]
+    if ema is not None:
+        fine += ["--ema", str(ema)]
     if config:
         fine += ["--config", *config]
     if mask_past:

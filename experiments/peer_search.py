@@ -1,11 +1,12 @@
 """Issue 18: a short, recorded hyper-parameter search for the peer arms, on held-out BC loss.
 
-TorchRL's ACT and diffusion policy each get the same search budget: their defaults, then one
-factor at a time (learning rate, ACT's KL weight, width/depth), each
-fine-tuned on the same demonstrations, epochs and seed as the RPT arm of the ``--base`` run and
-scored by the held-out BC loss every arm reports (standardized squared error of the chunk it
-executes, on the held-out demonstrations). The lowest loss is the peer's chosen setting; with
-``--val-episodes N`` the default and the chosen setting are also run on ``N`` validation layouts
+TorchRL's ACT and diffusion policy each get a short search: ACT its defaults, then one factor at
+a time (learning rate, KL weight, width/depth); the diffusion policy its noise schedule, training
+budget (a multiple of ``--epochs``) and weight average (``--ema``), sampled with 10 DDIM steps as the
+grids evaluate it. Each is fine-tuned on the same demonstrations and seed as the RPT arm of the
+``--base`` run and scored by the held-out BC loss every arm reports (standardized squared error of
+the chunk it executes, on the held-out demonstrations). The lowest loss is the peer's chosen setting;
+with ``--val-episodes N`` its first row and the chosen setting are also run on ``N`` validation layouts
 (seeds 2 000 000.., disjoint from training and from the evaluation seeds 1 000 000..), so the
 choice is checked in closed loop too. RPT itself runs at the paper's settings, untuned.
 
@@ -18,6 +19,7 @@ import json
 import pathlib
 import shlex
 import sys
+from typing import NamedTuple
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
@@ -26,21 +28,43 @@ import grid  # noqa: E402
 VALIDATION_SEED = 2_000_000
 """Layouts the search's closed-loop check runs on: neither training (< 1e6) nor evaluation (1e6..)."""
 
-SEARCH: dict[str, list[tuple[str, list[str], float | None]]] = {
-    # (name, --config fields, --lr; None: TrainConfig's 4e-4, the value RPT uses)
+class Setting(NamedTuple):
+    """One row of a peer's search: its ``--config`` fields, ``--lr`` (``None``: TrainConfig's 4e-4, the
+    value RPT uses), its training budget (``budget`` times ``--epochs``) and ``--ema``."""
+
+    name: str
+    config: tuple[str, ...] = ()
+    lr: float | None = None
+    budget: int = 1
+    ema: float | None = None
+
+
+DDIM = ("sampler=ddim", "inference_steps=10")
+"""Every diffusion row samples as the grids evaluate it: 10 DDIM steps (leading spacing, clean estimate
+clipped at 4), ~27x fewer score-network calls than TorchRL's 100-step chain."""
+COSINE = (*DDIM, "schedule=squaredcos")
+
+SEARCH: dict[str, list[Setting]] = {
+    # The first row of each method is its baseline: the closed-loop check runs it beside the chosen one.
     "act": [
-        ("defaults", [], None),
-        ("lr 1e-4", [], 1e-4),
-        ("lr 1e-3", [], 1e-3),
-        ("kl_weight 1", ["kl_weight=1"], None),
-        ("wider, deeper", ["hidden_dim=256", "num_encoder_layers=4", "num_decoder_layers=4"], None),
+        Setting("defaults"),
+        Setting("lr 1e-4", lr=1e-4),
+        Setting("lr 1e-3", lr=1e-3),
+        Setting("kl_weight 1", ("kl_weight=1",)),
+        Setting("wider, deeper", ("hidden_dim=256", "num_encoder_layers=4", "num_decoder_layers=4")),
     ],
+    # Searched again once the DDIM steps were fixed (commit a85c12f): the rows before it were scored with a
+    # chain that started at t = 99, where the squared-cosine schedule leaves no signal
+    # (points_before_ddim_fix/). Width 512 (the old search's choice) throughout; budget and EMA are
+    # Diffusion Policy's two training choices that the earlier grids did not both have.
     "diffusion": [
-        ("defaults", [], None),
-        ("lr 1e-4", [], 1e-4),
-        ("lr 1e-3", [], 1e-3),
-        ("wider", ["hidden_dim=512"], None),
-        ("deeper", ["num_blocks=6"], None),
+        Setting("ddim linear 1x", DDIM),
+        Setting("ddim linear 4x", DDIM, budget=4),
+        Setting("ddim cosine 1x", COSINE),
+        Setting("ddim cosine 4x", COSINE, budget=4),
+        Setting("ddim cosine 4x ema", COSINE, budget=4, ema=0.9999),
+        Setting("ddim cosine 16x", COSINE, budget=16),
+        Setting("ddim cosine 16x ema", COSINE, budget=16, ema=0.9999),
     ],
 }
 
@@ -62,13 +86,14 @@ def main() -> None:
     points = results / "points"  # finished settings, committed: a later session does not train them again
     jobs, keys = [], []
     for method in args.methods:
-        for name, config, lr in SEARCH[method]:
-            run = work / method / slug(name)
+        for setting in SEARCH[method]:
+            run = work / method / slug(setting.name)
             grid.restore_point(run, points / method)
-            jobs.append(grid.Job(f"{method}_{slug(name)}", grid.finetune_steps(
-                data=data, init="scratch", run=run, task=args.task, episodes=args.demos, epochs=args.epochs,
-                eval_episodes=0, config=config, method=method, lr=lr, **grid.policy_settings(args))))
-            keys.append((method, name, config, lr, run))
+            jobs.append(grid.Job(f"{method}_{slug(setting.name)}", grid.finetune_steps(
+                data=data, init="scratch", run=run, task=args.task, episodes=args.demos,
+                epochs=args.epochs * setting.budget, eval_episodes=0, config=setting.config, method=method,
+                lr=setting.lr, ema=setting.ema, **grid.policy_settings(args))))
+            keys.append((method, setting, run))
     runs = {job.name: run for job, (*_, run) in zip(jobs, keys)}
     grid.run_jobs(jobs, parallel=args.parallel, log_dir=work / "logs", dry_run=args.dry_run,
                   report_only=args.report_only,
@@ -77,13 +102,14 @@ def main() -> None:
         return
 
     rows = []
-    for (method, name, config, lr, run), job in zip(keys, jobs):
+    for (method, setting, run), job in zip(keys, jobs):
         summary_path = run / "finetune" / "summary.json"
         if not summary_path.exists():
             continue
         summary = json.loads(summary_path.read_text())
         val = summary.get("validation") or {}
-        rows.append({"method": method, "name": name, "config": config, "lr": lr or 4e-4, "run": str(run),
+        rows.append({"method": method, "name": setting.name, "config": list(setting.config),
+                     "lr": setting.lr or 4e-4, "ema": setting.ema, "budget": setting.budget, "run": str(run),
                      "val_bc_loss": val.get("bc_loss"), "objective": val.get("objective"),
                      "steps": summary["step"], "seconds": summary["elapsed_s"],
                      "command": job.steps[0].command})
@@ -97,7 +123,7 @@ def main() -> None:
     if args.val_episodes:
         check_jobs = []
         for method, best in chosen.items():
-            for name in dict.fromkeys(["defaults", best]):
+            for name in dict.fromkeys([SEARCH[method][0].name, best]):
                 run = work / method / slug(name)
                 check_jobs.append(grid.Job(f"{method}_{slug(name)}_validation", [grid.Step(
                     ["rpt-torchrl", "evaluate", "--policy", str(run / "finetune"), "--task", args.task,
@@ -124,14 +150,14 @@ def write_table(results: pathlib.Path, rows: list[dict], chosen: dict[str, str],
     lines = [f"# Peer hyper-parameter search on {args.task} ({args.demos} demos, {args.epochs} epochs, seed 0)", "",
              f"`{shlex.join(argv)}`", "", f"Machine: {machine_description()}.", "",
              "Scored by the held-out BC loss every arm reports (lower is better); **bold**: the chosen setting.",
-             "", "| method | setting | --config | lr | val BC loss | own objective | steps | seconds |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "", "| method | setting | --config | lr | --ema | val BC loss | own objective | steps | seconds |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         mark = "**" if chosen.get(r["method"]) == r["name"] else ""
         loss = f"{mark}{r['val_bc_loss']:.4f}{mark}" if r["val_bc_loss"] is not None else "–"
         objective = f"{r['objective']:.4f}" if r["objective"] is not None else "–"
         lines.append(f"| {r['method']} | {mark}{r['name']}{mark} | {' '.join(r['config']) or '–'} | {r['lr']:g} | "
-                     f"{loss} | {objective} | {r['steps']} | {r['seconds']:.0f} |")
+                     f"{r.get('ema') or '–'} | {loss} | {objective} | {r['steps']} | {r['seconds']:.0f} |")
     if success:
         lines += ["", f"Closed-loop check on {args.val_episodes} validation layouts (seeds {VALIDATION_SEED}..):", "",
                   "| method | setting | success | rate | 95% CI |", "| --- | --- | --- | --- | --- |"]

@@ -257,7 +257,7 @@ def _train_config(args: argparse.Namespace, device: Any):
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         warmup_epochs=args.epochs / 6 if args.warmup_epochs is None else args.warmup_epochs,
         val_fraction=args.val_fraction, seed=args.seed, bf16=use_bf16(device, args.bf16),
-        logger=args.logger,
+        logger=args.logger, ema=args.ema,
     )
 
 
@@ -576,6 +576,9 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
                         help="linear warm-up length (default: a sixth of --epochs, as the paper's 50/300)")
     parser.add_argument("--val-fraction", type=float, default=d.val_fraction, help="share of episodes held out")
     parser.add_argument("--seed", type=int, default=d.seed, help="seeds the initialisation, the split and sampling")
+    parser.add_argument("--ema", type=float, default=d.ema, metavar="DECAY",
+                        help="keep a moving average of the weights with this decay at most (e.g. 0.9999, Diffusion "
+                             "Policy's); validation and the saved policy use it (default: none)")
     _bf16_option(parser)
     parser.add_argument("--logger", default=d.logger, choices=list(LOGGERS), help="where the losses are logged")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out exactly")

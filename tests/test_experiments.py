@@ -312,7 +312,30 @@ def test_finetune_steps_of_a_peer_arm(tmp_path):
                                   eval_episodes=0, method="act", seed=2, config=["kl_weight=1"], lr=1e-3)
     assert fine.argv[fine.argv.index("--method") + 1] == "act" and "--init" not in fine.argv
     assert fine.argv[fine.argv.index("--seed") + 1] == "2" and fine.argv[fine.argv.index("--lr") + 1] == "0.001"
-    assert fine.argv[fine.argv.index("--config") + 1] == "kl_weight=1"
+    assert fine.argv[fine.argv.index("--config") + 1] == "kl_weight=1" and "--ema" not in fine.argv
+    (averaged,) = grid.finetune_steps(data=["d"], init="scratch", run=tmp_path / "r", task="pick", episodes=5,
+                                      epochs=3, eval_episodes=0, method="diffusion", ema=0.9999)
+    assert averaged.argv[averaged.argv.index("--ema") + 1] == "0.9999"
+
+
+def test_the_peer_search_trains_each_setting_at_its_budget_and_average(tmp_path, monkeypatch, capsys):
+    import peer_search
+
+    base = tmp_path / "base"
+    (base / "pretrain").mkdir(parents=True)
+    (base / "pretrain" / "summary.json").write_text("{}")
+    (base / "encoded" / "pick").mkdir(parents=True)
+    (base / "encoded" / "pick" / "meta.json").write_text("{}")
+    monkeypatch.setattr(sys, "argv", ["peer_search.py", "--base", str(base), "--work", str(tmp_path / "w"),
+                                      "--results", str(tmp_path / "r"), "--methods", "diffusion", "--epochs", "2",
+                                      "--dry-run"])
+    assert grid.run_script(peer_search.main) == 0
+    commands = [line for line in capsys.readouterr().out.splitlines() if "rpt-torchrl finetune" in line]
+    by_name = {line.split("]")[1].split(":")[0].strip(): line for line in commands}
+    assert len(by_name) == len(peer_search.SEARCH["diffusion"])
+    assert "--epochs 32" in by_name["diffusion_ddim_cosine_16x_ema"] and "--ema 0.9999" in by_name["diffusion_ddim_cosine_16x_ema"]
+    assert "--epochs 2 " in by_name["diffusion_ddim_linear_1x"] and "--ema" not in by_name["diffusion_ddim_linear_1x"]
+    assert all("sampler=ddim inference_steps=10" in line for line in commands)
 
 
 def test_a_saved_point_is_restored_and_not_run_again(tmp_path):

@@ -303,3 +303,24 @@ def test_cli_finetune_method_act(synthetic_encoded, tmp_path, capsys):
     assert main(["finetune", "--data", str(synthetic_encoded), "--method", "act", "--config", "dim_feedforward=x",
                  "--out", str(tmp_path / "z"), "--quiet"]) == 2
     assert "dim_feedforward takes an int or none" in capsys.readouterr().err
+
+
+def test_cli_ema_the_loaded_policy_is_the_average_validation_scored(synthetic_encoded, tmp_path):
+    from rpt_torchrl.cli import main
+    from rpt_torchrl.train.finetune import bc_loss, demo_split, mean_loss
+    from rpt_torchrl.train.windows import episode_windows
+
+    out = tmp_path / "ema"
+    assert main(["finetune", "--data", str(synthetic_encoded), "--method", "diffusion", "--config", "hidden_dim=32",
+                 "num_steps=20", "beta_end=0.5", "--episodes", "8", "--epochs", "2", "--batch-size", "8",
+                 "--ema", "0.99", "--out", str(out), "--quiet"]) == 0
+    payload = load_checkpoint(out)
+    assert payload["train_config"]["ema"] == 0.99 and "ema_raw" in payload
+    actor, _ = load_actor(out)
+    data = load_encoded_td(synthetic_encoded)
+    _, val_ids = demo_split(data, 8, 0.1)
+    windows = episode_windows(data, val_ids, context=1, chunk=actor.chunk_size)
+    torch.manual_seed(0)  # validation's own noise stream
+    assert mean_loss(bc_loss(actor), windows) == pytest.approx(payload["history"]["val"][-1]["bc_loss"], rel=1e-5)
+    raw = dict(zip([n for n, p in actor.named_parameters() if p.requires_grad], payload["ema_raw"]))
+    assert any(not torch.equal(p, raw[n]) for n, p in actor.named_parameters() if n in raw)

@@ -321,3 +321,64 @@ def test_two_updates_resume_exactly(tmp_path):
     assert resumed == full and torch.equal(resumed_weight, weight)
     payload = load_checkpoint(tmp_path / "cut")
     assert set(payload["optimizer"]) == {"a", "b"}
+
+
+
+class _Regression(torch.nn.Module):
+    """A linear fit of the sum of the inputs: the loss module of the moving-average tests."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = torch.nn.Linear(3, 1)
+
+    def forward(self, batch):
+        return {"loss_mse": (self.net(batch) - batch.sum(-1, keepdim=True)).pow(2).mean()}
+
+
+def _ema_run(out, *, ema, stop_after=None, resume=False, seen=None, steps=None):
+    from rpt_torchrl.train import Trainer, Update
+
+    torch.manual_seed(0)
+    loss = _Regression()
+    x = torch.randn(64, 3)
+    trainer = Trainer(
+        kind="demo", loss_module=loss, sample=lambda: x[torch.randint(64, (8,))], steps_per_epoch=5,
+        config=TrainConfig(epochs=4, warmup_epochs=0, lr=0.05, logger="none", ema=ema), out=out,
+        identity={"demo": 1}, updates=[Update(loss.net.named_parameters())], model_state=loss.net.state_dict,
+        load_model_state=loss.net.load_state_dict, progress=False,
+        on_step=(lambda step, _: steps.append(loss.net.weight.detach().clone())) if steps is not None else None,
+        validate=(lambda: seen.append(loss.net.weight.detach().clone()) or {}) if seen is not None else None)
+    trainer.restore(resume)
+    trainer.run(stop_after=stop_after)
+    return loss.net.weight.detach().clone()
+
+
+def test_ema_is_what_validation_and_the_checkpoint_hold_and_resume_is_exact(tmp_path):
+    seen = []
+    raw = _ema_run(tmp_path / "full", ema=0.9, seen=seen)
+    assert torch.equal(_ema_run(tmp_path / "plain", ema=None), raw)  # the average never feeds back into training
+    payload = load_checkpoint(tmp_path / "full")
+    assert torch.equal(payload["model"]["weight"], seen[-1]) and not torch.equal(seen[-1], raw)
+    assert torch.equal(payload["ema_raw"][0], raw)
+    _ema_run(tmp_path / "cut", ema=0.9, stop_after=7)  # cut mid-epoch, then resumed
+    assert torch.equal(_ema_run(tmp_path / "cut", ema=0.9, resume=True), raw)
+    assert torch.equal(load_checkpoint(tmp_path / "cut")["model"]["weight"], payload["model"]["weight"])
+
+
+def test_ema_average_follows_its_definition(tmp_path):
+    from rpt_torchrl.train.loop import ema_decay
+
+    weights = []  # the raw weights after each step, from a run without the average
+    _ema_run(None, ema=None, steps=weights)
+    average = torch.zeros_like(weights[0])
+    for step, w in enumerate(weights):
+        average = average.lerp(w, 1 - ema_decay(step, max_decay=0.8))
+    _ema_run(tmp_path / "ema", ema=0.8)
+    assert torch.allclose(load_checkpoint(tmp_path / "ema")["model"]["weight"], average, atol=1e-6)
+    assert ema_decay(0, max_decay=0.8) == 0.0 and len(weights) == 20
+
+
+def test_ema_is_recorded_only_when_set_and_checked():
+    assert "ema" not in TrainConfig().to_dict() and TrainConfig(ema=0.999).to_dict()["ema"] == 0.999
+    with pytest.raises(ValueError, match="ema=1.0 must be a decay in"):
+        TrainConfig(ema=1.0)

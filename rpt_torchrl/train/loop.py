@@ -44,8 +44,10 @@ __all__ = ["LOGGERS", "TrainConfig", "Trainer", "Update", "fit", "param_groups",
 log = logging.getLogger(__name__)
 
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
+EMA_POWER = 0.75
+"""The EMA's warm-up, Diffusion Policy's: the decay at optimizer step ``k`` is ``1 - (1 + k)^-0.75``, capped."""
 
-_LATER_FIELDS = {"betas": (0.9, 0.999), "schedule": "warmup_cosine"}
+_LATER_FIELDS = {"betas": (0.9, 0.999), "schedule": "warmup_cosine", "ema": None}
 """TrainConfig fields added after runs were recorded, with the value those runs had."""
 
 
@@ -69,6 +71,10 @@ class TrainConfig:
         log_every: optimizer steps between logged training losses.
         betas: AdamW's moment coefficients. Defaults to ``(0.9, 0.999)`` (MAE uses ``(0.9, 0.95)``).
         schedule: ``"warmup_cosine"`` (default) or ``"constant"`` (TD3+BC).
+        ema: keep an exponential moving average of the trained weights, with this decay at most
+            (warmed up as :func:`ema_decay` says), as Diffusion Policy does; validation and the
+            checkpoint's ``model`` (the weights every loader reads) are the average, the raw
+            weights are kept for resume. Defaults to ``None``: no average.
 
     Examples:
         >>> TrainConfig(epochs=3, warmup_epochs=1).to_dict()["epochs"]
@@ -93,6 +99,7 @@ class TrainConfig:
     log_every: int = 10
     betas: tuple[float, float] = (0.9, 0.999)
     schedule: str = "warmup_cosine"
+    ema: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "val_every", "log_every"):
@@ -113,6 +120,8 @@ class TrainConfig:
             raise ValueError(f"betas must be two numbers in [0, 1); got {self.betas}.")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule={self.schedule!r} is unknown; choose one of {SCHEDULES}.")
+        if self.ema is not None and not 0.0 < self.ema < 1.0:
+            raise ValueError(f"ema={self.ema} must be a decay in (0, 1), e.g. 0.9999, or None for no average.")
 
     def to_dict(self) -> dict[str, Any]:
         """The fields, as recorded in a run's identity and checkpoint."""
@@ -122,6 +131,19 @@ class TrainConfig:
             if fields[name] == default:
                 del fields[name]
         return fields
+
+
+def ema_decay(step: int, *, max_decay: float) -> float:
+    """The moving average's decay at optimizer step ``step`` (from 0): ``min(max_decay, 1 - (1 + step)^-0.75)``.
+
+    The warm-up (Diffusion Policy's ``EMAModel``) starts at 0, a copy, so the average never holds
+    the initialisation for long; it reaches 0.99 after ~460 steps and 0.999 after ~10 000.
+
+    Examples:
+        >>> ema_decay(0, max_decay=0.9999), round(ema_decay(1000, max_decay=0.9999), 4), ema_decay(10**9, max_decay=0.99)
+        (0.0, 0.9944, 0.99)
+    """
+    return min(max_decay, 1.0 - (1.0 + step) ** -EMA_POWER)
 
 
 @dataclasses.dataclass
@@ -238,6 +260,10 @@ class Trainer:
                                           total_steps=self.total_steps) for o in self.optimizers]
         self.history: dict[str, list] = {"train": [], "val": []}
         self.step = 0
+        # The moving average's copies of the trained parameters (each once, in the updates' order).
+        self._ema_params = list({id(p): p for u in self.updates for _, p in u.named_parameters
+                                 if p.requires_grad}.values()) if config.ema is not None else []
+        self._ema_shadow = [p.detach().clone() for p in self._ema_params]
         self.logger = None
         self._logger_state: Mapping | None = None
         self._elapsed_before = 0.0
@@ -284,6 +310,7 @@ class Trainer:
             check_identity(payload["identity"], self.identity, where=ckpt_path,
                            fix="resume with the same command, or choose another --out", error=CheckpointError)
             self.load_model_state(payload["model"])
+            self._restore_ema(payload.get("ema_raw"), where=ckpt_path)
             self._load_optim_state(payload["optimizer"], payload["scheduler"])
             states = payload["rng"]
             if len(states) != info.world_size:
@@ -297,6 +324,31 @@ class Trainer:
             log.info("%s holds no checkpoint yet: starting the run", out)
         out.mkdir(parents=True, exist_ok=True)
         self.logger = _make_logger(self.kind, self.config, out, self._logger_state) if info.is_main else None
+
+    # -- moving average ---------------------------------------------------------------------
+
+    def _restore_ema(self, raw: list[torch.Tensor] | None, *, where: pathlib.Path) -> None:
+        # The checkpoint's model is the average: it becomes the shadow, the raw weights go back in training.
+        if not self._ema_params:
+            return
+        if raw is None or len(raw) != len(self._ema_params):
+            raise CheckpointError(f"{where} holds no raw weights for ema={self.config.ema}: resume with the "
+                                  "command that wrote it, or choose another --out.")
+        with torch.no_grad():
+            for param, shadow, value in zip(self._ema_params, self._ema_shadow, raw):
+                shadow.copy_(param)
+                param.copy_(value)
+
+    def _update_ema(self) -> None:
+        decay = ema_decay(self.step, max_decay=self.config.ema)
+        with torch.no_grad():
+            for param, shadow in zip(self._ema_params, self._ema_shadow):
+                shadow.lerp_(param.detach(), 1.0 - decay)
+
+    def _swap_ema(self) -> None:
+        # Swapping storages (not copying) puts the average in the model and back, at no cost.
+        for param, shadow in zip(self._ema_params, self._ema_shadow):
+            param.data, shadow.data = shadow.data, param.data
 
     # -- step -------------------------------------------------------------------------------
 
@@ -329,6 +381,8 @@ class Trainer:
             total = value if total is None else total + value
         for scheduler in self.schedulers:
             scheduler.step()
+        if self._ema_params:
+            self._update_ema()
         if info.enabled:
             dist.all_reduce(total)
             total /= info.world_size
@@ -345,9 +399,13 @@ class Trainer:
         if self.validate_fn is None or not self.dist_info.is_main:
             return
         self.loss_module.eval()
-        with torch.no_grad(), torch.autocast(self.dist_info.device.type, dtype=torch.bfloat16,
-                                             enabled=self.config.bf16):
-            figures = self.validate_fn()
+        self._swap_ema()  # the average is the model validation scores
+        try:
+            with torch.no_grad(), torch.autocast(self.dist_info.device.type, dtype=torch.bfloat16,
+                                                 enabled=self.config.bf16):
+                figures = self.validate_fn()
+        finally:
+            self._swap_ema()
         self.loss_module.train()
         self.history["val"].append({"step": self.step, "epoch": self.step / self.steps_per_epoch, **figures})
         if self.logger is not None:
@@ -364,9 +422,17 @@ class Trainer:
         states = all_gather_objects(rng_state(), info)
         if info.is_main:
             optimizer, scheduler = self._optim_state()
+            # The checkpoint's model is the average, the weights every loader reads (written before the
+            # next step changes either storage, so no copies).
+            ema_raw = {"ema_raw": [p.detach() for p in self._ema_params]} if self._ema_params else {}
+            self._swap_ema()
+            try:
+                model = self.model_state()
+            finally:
+                self._swap_ema()
             save_atomic({
                 "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": self.kind,
-                "identity": dict(self.identity), "model": self.model_state(), "optimizer": optimizer,
+                "identity": dict(self.identity), "model": model, **ema_raw, "optimizer": optimizer,
                 "scheduler": scheduler, "rng": states, "history": self.history, "step": self.step,
                 "total_steps": self.total_steps, "train_config": self.config.to_dict(),
                 "logger": self.logger.state_dict() if self.logger is not None else None,
