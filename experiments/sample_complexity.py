@@ -30,14 +30,19 @@ import grid  # noqa: E402
 ARMS = ("rpt", "scratch", "act", "diffusion")
 
 
-def arm_label(arm: str, diffusion_budget: int) -> str:
-    """The arm's name in run directories and tables: ``diffusion_<K>x`` when it trains ``K`` times longer.
+def arm_label(arm: str, diffusion_budget: int, diffusion_ema: float | None = None) -> str:
+    """The arm's name in run directories and tables: ``diffusion_<K>x`` when it trains ``K`` times longer,
+    ``_ema`` when it keeps a moving average of its weights (each a different arm, with its own points).
 
     Examples:
         >>> arm_label("diffusion", 16), arm_label("diffusion", 1), arm_label("act", 16)
         ('diffusion_16x', 'diffusion', 'act')
+        >>> arm_label("diffusion", 4, 0.9999), arm_label("diffusion", 1, 0.9999), arm_label("rpt", 4, 0.9999)
+        ('diffusion_4x_ema', 'diffusion_ema', 'rpt')
     """
-    return f"{arm}_{diffusion_budget}x" if arm == "diffusion" and diffusion_budget > 1 else arm
+    if arm != "diffusion":
+        return arm
+    return arm + (f"_{diffusion_budget}x" if diffusion_budget > 1 else "") + ("_ema" if diffusion_ema else "")
 
 
 def run_name(arm: str, demos: int, seed: int) -> str:
@@ -58,6 +63,9 @@ def main() -> None:
                         help="the diffusion arm trains K times the other arms' gradient steps (its points are then "
                              "named diffusion_Kx: a different arm); held-out BC loss keeps falling to 16x "
                              "(results/peer_search/pick/diffusion_budget.md)")
+    parser.add_argument("--diffusion-ema", type=float, default=None, metavar="DECAY",
+                        help="the diffusion arm keeps a moving average of its weights (its `finetune --ema`), as "
+                             "Diffusion Policy does; its points are then named ..._ema (default: none)")
     args = parser.parse_args()
     if args.diffusion_budget < 1:
         parser.error(f"--diffusion-budget must be at least 1; got {args.diffusion_budget}")
@@ -70,7 +78,7 @@ def main() -> None:
     arm_config = {"rpt": (), "scratch": grid.trunk_overrides(paths["pretrain"]), "act": (),
                   "diffusion": tuple(args.diffusion_config)}
     points = results / "points"  # finished points, committed: a later session does not train them again
-    label = {arm: arm_label(arm, args.diffusion_budget) for arm in args.arms}
+    label = {arm: arm_label(arm, args.diffusion_budget, args.diffusion_ema) for arm in args.arms}
     jobs, runs = [], {}
     # seed-major order: a stopped run has every point at its first seeds before any at the last
     for seed in args.seeds:
@@ -86,7 +94,8 @@ def main() -> None:
                     data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run, task=args.task,
                     episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes, seed=seed,
                     method=arm if arm in ("act", "diffusion") else "rpt",
-                    config=arm_config[arm], **grid.policy_settings(args))))
+                    config=arm_config[arm], ema=args.diffusion_ema if arm == "diffusion" else None,
+                    **grid.policy_settings(args))))
                 runs.setdefault((label[arm], demos), []).append(run)
     grid.run_point_jobs(jobs, {job.name: work / job.name for job in jobs}, points, args, log_dir=work / "logs")
     if args.dry_run:
@@ -104,7 +113,9 @@ def main() -> None:
               f"({args.epochs} at {max(args.demos)} demos); evaluation seeds 1000000.. (unseen layouts)."
               + (f" Diffusion arm: {' '.join(args.diffusion_config)}." if args.diffusion_config else "")
               + (f" {label['diffusion']}: the diffusion arm at {args.diffusion_budget}x those gradient steps."
-                 if args.diffusion_budget > 1 and "diffusion" in label else ""),
+                 if args.diffusion_budget > 1 and "diffusion" in label else "")
+              + (f" The diffusion arm's weights are a moving average (--ema {args.diffusion_ema})."
+                 if args.diffusion_ema and "diffusion" in label else ""),
         encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=arms,
                             xlabel="fine-tuning demonstrations", title=f"{args.task}: success vs demonstrations")
