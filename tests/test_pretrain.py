@@ -353,16 +353,19 @@ def _ema_run(out, *, ema, stop_after=None, resume=False, seen=None, steps=None):
     return loss.net.weight.detach().clone()
 
 
-def test_ema_is_what_validation_and_the_checkpoint_hold_and_resume_is_exact(tmp_path):
+def test_ema_is_what_validation_the_checkpoint_and_the_finished_model_hold_and_resume_is_exact(tmp_path):
     seen = []
-    raw = _ema_run(tmp_path / "full", ema=0.9, seen=seen)
-    assert torch.equal(_ema_run(tmp_path / "plain", ema=None), raw)  # the average never feeds back into training
+    finished = _ema_run(tmp_path / "full", ema=0.9, seen=seen)
+    raw = _ema_run(tmp_path / "plain", ema=None)
     payload = load_checkpoint(tmp_path / "full")
-    assert torch.equal(payload["model"]["weight"], seen[-1]) and not torch.equal(seen[-1], raw)
-    assert torch.equal(payload["ema_raw"][0], raw)
+    assert torch.equal(payload["ema_raw"][0], raw)  # the average never feeds back into training
+    assert torch.equal(payload["model"]["weight"], seen[-1]) and torch.equal(finished, seen[-1])
+    assert not torch.equal(seen[-1], raw)
     _ema_run(tmp_path / "cut", ema=0.9, stop_after=7)  # cut mid-epoch, then resumed
-    assert torch.equal(_ema_run(tmp_path / "cut", ema=0.9, resume=True), raw)
-    assert torch.equal(load_checkpoint(tmp_path / "cut")["model"]["weight"], payload["model"]["weight"])
+    assert torch.equal(_ema_run(tmp_path / "cut", ema=0.9, resume=True), finished)
+    resumed = load_checkpoint(tmp_path / "cut")
+    assert torch.equal(resumed["model"]["weight"], payload["model"]["weight"])
+    assert torch.equal(resumed["ema_raw"][0], raw)
 
 
 def test_ema_average_follows_its_definition(tmp_path):

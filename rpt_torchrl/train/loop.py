@@ -72,9 +72,9 @@ class TrainConfig:
         betas: AdamW's moment coefficients. Defaults to ``(0.9, 0.999)`` (MAE uses ``(0.9, 0.95)``).
         schedule: ``"warmup_cosine"`` (default) or ``"constant"`` (TD3+BC).
         ema: keep an exponential moving average of the trained weights, with this decay at most
-            (warmed up as :func:`ema_decay` says), as Diffusion Policy does; validation and the
-            checkpoint's ``model`` (the weights every loader reads) are the average, the raw
-            weights are kept for resume. Defaults to ``None``: no average.
+            (warmed up as :func:`ema_decay` says), as Diffusion Policy does; validation, the
+            checkpoint's ``model`` (the weights every loader reads) and the model once the run
+            finishes are the average; the raw weights are kept for resume. Defaults to ``None``: no average.
 
     Examples:
         >>> TrainConfig(epochs=3, warmup_epochs=1).to_dict()["epochs"]
@@ -488,6 +488,12 @@ class Trainer:
                 break
         if bar is not None:
             bar.close()
+        if self._ema_params and self.step >= self.total_steps:
+            # A finished run leaves the average in the model, as its checkpoint does (copied: the
+            # shadow stays the average too, so a later save still writes it as the model).
+            with torch.no_grad():
+                for param, shadow in zip(self._ema_params, self._ema_shadow):
+                    param.copy_(shadow)
         return self._summary(steps_this_call)
 
     def _summary(self, steps_this_call: int) -> dict[str, Any]:
