@@ -426,15 +426,19 @@ def trunk_overrides(pretrain: pathlib.Path) -> list[str]:
 
 def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, init: str, task: str, demos: int,
                        epochs: int, eval_episodes: int, trainable: str = "all",
-                       temporal_ensemble: float | None = None, mask_past: Sequence[str] = (), seed: int = 0) -> bool:
+                       temporal_ensemble: float | None = None, mask_past: Sequence[str] = (), seed: int = 0,
+                       peer_config: Sequence[str] = (), ema: float | None = None) -> bool:
     """Links the pipeline's own fine-tuning + evaluation as this point when they are the same run.
 
-    Same arm (``init``: ``rpt``, ``scratch`` or a peer the pipeline ran), training seed, task,
+    Same arm (``init``: ``rpt``, ``scratch`` or a peer the pipeline ran, at its defaults: no
+    ``peer_config``), no moving average (``ema``; the pipeline keeps none), training seed, task,
     demonstrations, epochs, full fine-tuning and evaluation (episodes, execution): the pipeline
     already measured this point, so it is not trained twice.
     """
     r = base_report(paths)
     if run.exists() or not r or trainable != "all" or r.get("train_seed", 0) != seed:
+        return False
+    if tuple(peer_config) or ema is not None:
         return False
     if not (paths["base"] / f"eval_{init}" / "results.json").exists():
         return False

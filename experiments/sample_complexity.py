@@ -88,8 +88,11 @@ def main() -> None:
                 grid.restore_point(run, points)
                 epochs = grid.scaled_epochs(args.epochs, demos, max(args.demos))
                 epochs *= args.diffusion_budget if arm == "diffusion" else 1
+                diffusion = arm == "diffusion"
                 grid.reuse_pipeline_run(run, paths, init=arm, task=args.task, demos=demos, epochs=epochs,
-                                        eval_episodes=args.eval_episodes, seed=seed, **grid.policy_settings(args))
+                                        eval_episodes=args.eval_episodes, seed=seed, **grid.policy_settings(args),
+                                        peer_config=arm_config[arm] if diffusion else (),
+                                        ema=args.diffusion_ema if diffusion else None)
                 jobs.append(grid.Job(run.name, grid.finetune_steps(
                     data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run, task=args.task,
                     episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes, seed=seed,

@@ -109,6 +109,10 @@ def test_a_pipeline_point_is_reused_only_with_the_same_settings(tmp_path):
     assert not grid.reuse_pipeline_run(tmp_path / "a", paths, **same)  # the base masked past actions
     assert not grid.reuse_pipeline_run(tmp_path / "c", paths, **same, mask_past=("action",), seed=1)  # other seed
     assert not grid.reuse_pipeline_run(tmp_path / "d", paths, **{**same, "init": "act"}, mask_past=("action",))
+    # The pipeline trains every arm at its defaults, without a moving average.
+    assert not grid.reuse_pipeline_run(tmp_path / "e", paths, **same, mask_past=("action",), ema=0.9999)
+    assert not grid.reuse_pipeline_run(tmp_path / "f", paths, **same, mask_past=("action",),
+                                       peer_config=("sampler=ddim",))
     assert grid.reuse_pipeline_run(tmp_path / "b", paths, **same, mask_past=("action",))
     assert (tmp_path / "b" / "finetune").resolve() == (base / "finetune_rpt").resolve()
 

@@ -322,5 +322,6 @@ def test_cli_ema_the_loaded_policy_is_the_average_validation_scored(synthetic_en
     windows = episode_windows(data, val_ids, context=1, chunk=actor.chunk_size)
     torch.manual_seed(0)  # validation's own noise stream
     assert mean_loss(bc_loss(actor), windows) == pytest.approx(payload["history"]["val"][-1]["bc_loss"], rel=1e-5)
-    raw = dict(zip([n for n, p in actor.named_parameters() if p.requires_grad], payload["ema_raw"]))
-    assert any(not torch.equal(p, raw[n]) for n, p in actor.named_parameters() if n in raw)
+    raw = payload["ema_raw"]
+    assert set(raw) == {f"model.{n}" for n, p in actor.named_parameters() if p.requires_grad}
+    assert any(not torch.equal(p, raw[f"model.{n}"]) for n, p in actor.named_parameters() if f"model.{n}" in raw)

@@ -358,14 +358,35 @@ def test_ema_is_what_validation_the_checkpoint_and_the_finished_model_hold_and_r
     finished = _ema_run(tmp_path / "full", ema=0.9, seen=seen)
     raw = _ema_run(tmp_path / "plain", ema=None)
     payload = load_checkpoint(tmp_path / "full")
-    assert torch.equal(payload["ema_raw"][0], raw)  # the average never feeds back into training
+    assert torch.equal(payload["ema_raw"]["model.weight"], raw)  # the average never feeds back into training
     assert torch.equal(payload["model"]["weight"], seen[-1]) and torch.equal(finished, seen[-1])
     assert not torch.equal(seen[-1], raw)
     _ema_run(tmp_path / "cut", ema=0.9, stop_after=7)  # cut mid-epoch, then resumed
     assert torch.equal(_ema_run(tmp_path / "cut", ema=0.9, resume=True), finished)
     resumed = load_checkpoint(tmp_path / "cut")
     assert torch.equal(resumed["model"]["weight"], payload["model"]["weight"])
-    assert torch.equal(resumed["ema_raw"][0], raw)
+    assert torch.equal(resumed["ema_raw"]["model.weight"], raw)
+
+
+def test_ema_a_save_after_the_finish_still_writes_the_raw_weights_and_the_average_is_part_of_the_identity(tmp_path):
+    from rpt_torchrl.train import Trainer, Update
+
+    raw = _ema_run(tmp_path / "plain", ema=None)
+    torch.manual_seed(0)
+    loss = _Regression()
+    x = torch.randn(64, 3)
+    trainer = Trainer(kind="demo", loss_module=loss, sample=lambda: x[torch.randint(64, (8,))], steps_per_epoch=5,
+                      config=TrainConfig(epochs=4, warmup_epochs=0, lr=0.05, logger="none", ema=0.9),
+                      out=tmp_path / "late", identity={"demo": 1}, updates=[Update(loss.net.named_parameters())],
+                      model_state=loss.net.state_dict, load_model_state=loss.net.load_state_dict, progress=False)
+    trainer.restore()
+    trainer.run(checkpoint=False)  # as RL fine-tuning runs it, saving itself afterwards
+    trainer.save()
+    payload = load_checkpoint(tmp_path / "late")
+    assert torch.equal(payload["ema_raw"]["model.weight"], raw)
+    assert torch.equal(payload["model"]["weight"], loss.net.weight) and not torch.equal(loss.net.weight, raw)
+    with pytest.raises(CheckpointError, match="ema"):  # an averaged run is not resumed without the average
+        _ema_run(tmp_path / "late", ema=None, resume=True)
 
 
 def test_ema_average_follows_its_definition(tmp_path):

@@ -260,10 +260,15 @@ class Trainer:
                                           total_steps=self.total_steps) for o in self.optimizers]
         self.history: dict[str, list] = {"train": [], "val": []}
         self.step = 0
-        # The moving average's copies of the trained parameters (each once, in the updates' order).
-        self._ema_params = list({id(p): p for u in self.updates for _, p in u.named_parameters
-                                 if p.requires_grad}.values()) if config.ema is not None else []
+        # The moving average's copies of the trained parameters, each once, named "<update>.<parameter>".
+        named = {}
+        for update in self.updates if config.ema is not None else ():
+            for name, param in update.named_parameters:
+                if param.requires_grad and all(param is not q for q in named.values()):
+                    named[f"{update.name}.{name}"] = param
+        self._ema_names, self._ema_params = list(named), list(named.values())
         self._ema_shadow = [p.detach().clone() for p in self._ema_params]
+        self._average_in_model = False  # a finished run holds the average in the model, the raw weights aside
         self.logger = None
         self._logger_state: Mapping | None = None
         self._elapsed_before = 0.0
@@ -327,17 +332,20 @@ class Trainer:
 
     # -- moving average ---------------------------------------------------------------------
 
-    def _restore_ema(self, raw: list[torch.Tensor] | None, *, where: pathlib.Path) -> None:
+    def _restore_ema(self, raw: Mapping[str, torch.Tensor] | None, *, where: pathlib.Path) -> None:
         # The checkpoint's model is the average: it becomes the shadow, the raw weights go back in training.
         if not self._ema_params:
+            if raw is not None:
+                raise CheckpointError(f"{where} holds a run with a moving average of its weights: resume it with "
+                                      "its --ema, or choose another --out.")
             return
-        if raw is None or len(raw) != len(self._ema_params):
-            raise CheckpointError(f"{where} holds no raw weights for ema={self.config.ema}: resume with the "
-                                  "command that wrote it, or choose another --out.")
+        if raw is None or list(raw) != self._ema_names:
+            raise CheckpointError(f"{where} holds no raw weights of these parameters for ema={self.config.ema}: "
+                                  "resume with the command that wrote it, or choose another --out.")
         with torch.no_grad():
-            for param, shadow, value in zip(self._ema_params, self._ema_shadow, raw):
+            for param, shadow, name in zip(self._ema_params, self._ema_shadow, self._ema_names):
                 shadow.copy_(param)
-                param.copy_(value)
+                param.copy_(raw[name])
 
     def _update_ema(self) -> None:
         decay = ema_decay(self.step, max_decay=self.config.ema)
@@ -347,6 +355,8 @@ class Trainer:
 
     def _swap_ema(self) -> None:
         # Swapping storages (not copying) puts the average in the model and back, at no cost.
+        if self._average_in_model:
+            return
         for param, shadow in zip(self._ema_params, self._ema_shadow):
             param.data, shadow.data = shadow.data, param.data
 
@@ -424,7 +434,8 @@ class Trainer:
             optimizer, scheduler = self._optim_state()
             # The checkpoint's model is the average, the weights every loader reads (written before the
             # next step changes either storage, so no copies).
-            ema_raw = {"ema_raw": [p.detach() for p in self._ema_params]} if self._ema_params else {}
+            raw = self._ema_shadow if self._average_in_model else [p.detach() for p in self._ema_params]
+            ema_raw = {"ema_raw": dict(zip(self._ema_names, raw))} if self._ema_params else {}
             self._swap_ema()
             try:
                 model = self.model_state()
@@ -488,12 +499,11 @@ class Trainer:
                 break
         if bar is not None:
             bar.close()
-        if self._ema_params and self.step >= self.total_steps:
-            # A finished run leaves the average in the model, as its checkpoint does (copied: the
-            # shadow stays the average too, so a later save still writes it as the model).
-            with torch.no_grad():
-                for param, shadow in zip(self._ema_params, self._ema_shadow):
-                    param.copy_(shadow)
+        if self._ema_params and self.step >= self.total_steps and not self._average_in_model:
+            # A finished run leaves the average in the model, as its checkpoint does; the raw weights
+            # stay in the shadow, so a later save still writes both.
+            self._swap_ema()
+            self._average_in_model = True
         return self._summary(steps_this_call)
 
     def _summary(self, steps_this_call: int) -> dict[str, Any]:
