@@ -141,3 +141,9 @@ def check_frame_schedule(make, cameras, *, steps: int = 10) -> None:
     for cam in cameras:
         frames, reference = scheduled["next", *image_key(cam)], every["next", *image_key(cam)]
         assert torch.equal(frames[rendered], reference[rendered]) and not frames[~rendered].any()
+
+
+def pytest_collection_modifyitems(config, items):
+    # Long checks first: under pytest-xdist the tests that start last decide when the run ends, so the
+    # short ones fill in around the long ones rather than after them (a stable sort keeps file order).
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
