@@ -41,7 +41,7 @@ class Setting(NamedTuple):
 
 DDIM = ("sampler=ddim", "inference_steps=10")
 """Every diffusion row samples as the grids evaluate it: 10 DDIM steps (leading spacing, clean estimate
-clipped at 4), ~27x fewer score-network calls than TorchRL's 100-step chain."""
+clipped at 4), 10x fewer score-network calls than TorchRL's 100-step chain."""
 COSINE = (*DDIM, "schedule=squaredcos")
 
 SEARCH: dict[str, list[Setting]] = {

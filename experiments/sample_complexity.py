@@ -97,7 +97,7 @@ def main() -> None:
                     data=data, init=paths["pretrain"] if arm == "rpt" else "scratch", run=run, task=args.task,
                     episodes=demos, epochs=epochs, eval_episodes=args.eval_episodes, seed=seed,
                     method=arm if arm in ("act", "diffusion") else "rpt",
-                    config=arm_config[arm], ema=args.diffusion_ema if arm == "diffusion" else None,
+                    config=arm_config[arm], ema=args.diffusion_ema if diffusion else None,
                     **grid.policy_settings(args))))
                 runs.setdefault((label[arm], demos), []).append(run)
     grid.run_point_jobs(jobs, {job.name: work / job.name for job in jobs}, points, args, log_dir=work / "logs")
