@@ -127,7 +127,9 @@ def main() -> None:
             continue
         with torch.random.fork_rng():
             torch.manual_seed(0)
-            deterministic = mean_loss(bc_loss(actor), windows)  # TorchRL losses: DETERMINISTIC, zero start
+            zero_start = bc_loss(actor)
+            zero_start.deterministic_sampling_mode = ExplorationType.DETERMINISTIC  # the chain from zeros
+            deterministic = mean_loss(zero_start, windows)
             sampled_loss = bc_loss(actor)
             sampled_loss.deterministic_sampling_mode = ExplorationType.RANDOM
             loss = mean_loss(sampled_loss, windows)

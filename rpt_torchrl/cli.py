@@ -640,9 +640,10 @@ def _evaluate_options(parser: argparse.ArgumentParser) -> None:
                              "default: execute each chunk open loop)")
     parser.add_argument("--video", type=int, default=d["video"], help="episodes to save as GIFs, successes first")
     parser.add_argument("--exploration", default=d["exploration"], choices=list(EXPLORATIONS),
-                        help="TorchRL interaction type of the rollouts: deterministic (the diffusion policy decodes "
-                             "from the prior mean, as the held-out BC loss scores it) or random (it samples); "
-                             "RPT and ACT are the same either way")
+                        help="TorchRL interaction type of the rollouts: random (the diffusion policy samples, "
+                             "noise seeded per episode and step) or deterministic (its chain starts from zeros); "
+                             "RPT and ACT are the same either way (default: the policy's own: random for the "
+                             "diffusion policy, deterministic otherwise)")
     parser.add_argument("--encoder", default=d["encoder"],
                         help="the encoder file, if it moved since encoding (default: the recorded one)")
     parser.add_argument("--threads", type=int, default=0,

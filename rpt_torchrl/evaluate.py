@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import json
 import logging
@@ -29,9 +30,42 @@ EXPLORATIONS = {"deterministic": ExplorationType.DETERMINISTIC, "random": Explor
 """The TorchRL interaction types a rollout may run under (``--exploration``)."""
 
 
+def policy_exploration(actor) -> str:
+    """The interaction type an actor is executed and scored under unless told: its ``default_exploration``.
+
+    ``"random"`` for the diffusion policy (:class:`~rpt_torchrl.peers.DiffusionChunkActor`), which
+    samples as Diffusion Policy does; ``"deterministic"`` for every other actor (RPT's and ACT's
+    chunks do not depend on it).
+
+    Examples:
+        >>> policy_exploration(object())
+        'deterministic'
+    """
+    exploration = getattr(actor, "default_exploration", "deterministic")
+    if exploration not in EXPLORATIONS:
+        raise ValueError(f"{type(actor).__name__}.default_exploration={exploration!r}: choose one of {list(EXPLORATIONS)}.")
+    return exploration
+
+
+def call_seed(noise_seed: int, episodes: Sequence[int], steps: Sequence[int]) -> int:
+    """The torch seed of one policy call: a function of the noise seed, the episodes in the batch and their steps.
+
+    A sampling policy then draws the same noise for the same episode at the same step however
+    often the evaluation is stopped and resumed; with one worker, an episode's outcome depends
+    on its seed alone.
+
+    Examples:
+        >>> call_seed(0, [3], [0]) == call_seed(0, [3], [0]) != call_seed(0, [3], [1])
+        True
+    """
+    digest = hashlib.blake2b(repr((int(noise_seed), [int(e) for e in episodes], [int(s) for s in steps])).encode(),
+                             digest_size=8).digest()
+    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
+
+
 def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int | Sequence[int], video_episodes: int = 0,
                  cameras=CAMERAS, progress: bool = False,
-                 on_episode: Callable[[dict[str, Any]], None] | None = None,
+                 on_episode: Callable[[dict[str, Any]], None] | None = None, noise_seed: int | None = None,
                  ) -> tuple[list[dict[str, Any]], dict[int, list]]:
     """Steps a batched env (from :func:`~rpt_torchrl.policy.batched_policy_env`) until the episodes
     are done: ``episodes`` is a count ``n`` (ids ``0 … n-1``) or the ids, as the env was given
@@ -39,7 +73,9 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int | Sequence[
     ``video_episodes`` episodes (``{id: [step frames {camera: HxWx3}]}``): the first successful
     ones, topped up with the first failures when fewer succeed (a video shows the policy working
     where it does, and how it fails where it never does). ``on_episode(record)`` is called as
-    each episode finishes (:func:`evaluate` stores it there, so a stopped evaluation resumes)."""
+    each episode finishes (:func:`evaluate` stores it there, so a stopped evaluation resumes).
+    ``noise_seed`` (a sampling policy's): torch is seeded before every policy call with
+    :func:`call_seed` of it, the batch's episodes and their steps (the caller's RNG is restored)."""
     from tqdm.auto import tqdm
 
     wanted = set(range(episodes)) if isinstance(episodes, int) else set(episodes)
@@ -51,8 +87,11 @@ def run_episodes(env, policy: TensorDictModuleBase, *, episodes: int | Sequence[
     running: dict[int, dict[str, Any]] = {}
     bar = tqdm(total=len(wanted), desc="evaluate", unit="ep", disable=not progress)
     td = env.reset()
-    with torch.no_grad():
+    with torch.no_grad(), torch.random.fork_rng(enabled=noise_seed is not None):
         while len(results) < len(wanted):
+            if noise_seed is not None:
+                now = td.get(EPISODE_KEY).reshape(-1).tolist()
+                torch.manual_seed(call_seed(noise_seed, now, [running[e]["steps"] if e in running else 0 for e in now]))
             td = policy(td)
             td, root = env.step_and_maybe_reset(td)
             ids = td.get(EPISODE_KEY).reshape(-1).tolist()
@@ -220,7 +259,7 @@ def evaluate(
     temporal_ensemble: float | None = None,
     video: int = 0,
     encoder: str | None = None,
-    exploration: str = "deterministic",
+    exploration: str | None = None,
     parallel: bool = True,
     env_options: dict[str, Any] | None = None,
     progress: bool = True,
@@ -253,11 +292,13 @@ def evaluate(
         video: episodes to record, successes first.
         encoder: the encoder file if it moved since encoding (``PATH`` or ``mvp:PATH``).
         exploration: the TorchRL interaction type the rollouts run under (:data:`EXPLORATIONS`):
-            ``"deterministic"``, TorchRL's convention for evaluation and the type its losses (so the
-            held-out BC loss) run under, where the diffusion policy decodes from the prior mean (its
-            chain starts from zeros, as ACT decodes at ``z = 0``); ``"random"``: it samples. RPT and
-            ACT do not sample: the same either way. Recorded in ``results.json``. Defaults to
-            ``"deterministic"``.
+            ``"random"``: the diffusion policy samples its chunk (from noise seeded per episode and
+            step, :func:`call_seed`); ``"deterministic"``: its chain starts from zeros instead, a point
+            off the data (on pick, 100 demos, its held-out chunk error is 0.244 from zeros vs 0.097
+            sampled, and it picked 0 of 50 validation layouts). RPT and ACT do not sample: the same
+            either way. RL agents' ``"deterministic"`` executes their corrections' mean. Recorded in
+            ``results.json``. Defaults to ``None``: the actor's own (:func:`policy_exploration`; an
+            RL agent: ``"deterministic"``).
         parallel: ``ParallelEnv`` workers (``False``: ``SerialEnv``, in this process).
         env_options: further :func:`~rpt_torchrl.envs.make_env` options (``benchmarks/evaluate.py``
             runs the old rendering and reset path with them); not recorded as a setting, since
@@ -282,11 +323,12 @@ def evaluate(
     from rpt_torchrl.vision.checkpoint import sha256_file
     from rpt_torchrl.viz import save_gif, side_by_side
 
-    if exploration not in EXPLORATIONS:
+    if exploration is not None and exploration not in EXPLORATIONS:
         raise ValueError(f"--exploration {exploration!r}: choose one of {list(EXPLORATIONS)}.")
     device = resolve_device(device)
     payload = load_checkpoint(policy_run)
-    if payload.get("kind") == "rl_finetune":  # a residual agent on its behaviour-cloned actor
+    rl_agent = payload.get("kind") == "rl_finetune"
+    if rl_agent:  # a residual agent on its behaviour-cloned actor
         from rpt_torchrl.agents.rl_finetune import load_rl_policy
 
         actor, policy, transforms, payload = load_rl_policy(payload, replan_interval=replan_interval,
@@ -297,6 +339,8 @@ def evaluate(
         policy = make_policy(actor, chunk_size=actor.chunk_size, replan_interval=replan_interval,
                              temporal_ensemble=temporal_ensemble)
         transforms = None
+    if exploration is None:
+        exploration = "deterministic" if rl_agent else policy_exploration(actor)
     policy.to(device)
     vision, loaded, identity = policy_encoder(payload, encoder=encoder)
     check_unseen(payload, seed=seed, episodes=episodes)
@@ -331,7 +375,7 @@ def evaluate(
         try:
             with set_exploration_type(EXPLORATIONS[exploration]):
                 new, frames = run_episodes(env, policy, episodes=missing, video_episodes=video, cameras=cameras,
-                                           progress=progress,
+                                           progress=progress, noise_seed=seed if exploration == "random" else None,
                                            on_episode=lambda rec: keep({**rec, "seed": seed + rec["episode"]}))
         finally:
             env.close()

@@ -416,8 +416,8 @@ def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: in
     dest = out / f"eval_{name}"
     settings = {"policy": str(out / f"finetune_{name}"), "task": task, "episodes": p.eval_episodes,
                 "seed": EVAL_SEED, "temporal_ensemble": p.temporal_ensemble, "video": 2}
-    if method == "diffusion":  # the only arm that samples: a run from before evaluated sampled chunks, not these
-        settings["exploration"] = "deterministic"
+    if method == "diffusion":  # the only arm that samples: a run from before executed the chain from zeros
+        settings["exploration"] = "random"
     timings[f"evaluate {name}"], _ = timed_stage(f"evaluate {name}", dest, settings, lambda: evaluate(
         out / f"finetune_{name}", task=task, episodes=p.eval_episodes, seed=EVAL_SEED, out=dest, workers=workers,
         parallel=workers > 1, video=2, temporal_ensemble=p.temporal_ensemble, progress=progress, device=device))

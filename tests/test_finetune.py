@@ -263,6 +263,24 @@ class TestPeerMethods:
         assert len(cameras) == 3 and context == 1
         window = context_windows(load_encoded_td(synthetic_encoded), torch.arange(4), context=1, chunk=3)
         assert actor(window.select(*actor.in_keys))["vla_action", "chunk"].shape == (4, 3, 8)
+        # The held-out BC loss scores the chunk evaluation executes: the diffusion policy's sampled one.
+        from torchrl.envs.utils import ExplorationType
+
+        from rpt_torchrl.evaluate import policy_exploration
+        from rpt_torchrl.train.finetune import bc_loss, mean_loss
+
+        held_out = bc_loss(actor)
+        expected = {"act": ExplorationType.DETERMINISTIC, "diffusion": ExplorationType.RANDOM}[method]
+        assert held_out.deterministic_sampling_mode == expected
+        assert policy_exploration(actor) == {"act": "deterministic", "diffusion": "random"}[method]
+        zero_start = bc_loss(actor)
+        zero_start.deterministic_sampling_mode = ExplorationType.DETERMINISTIC
+        scores = []
+        for loss in (held_out, held_out, zero_start):
+            torch.manual_seed(0)
+            scores.append(mean_loss(loss, window))
+        assert scores[0] == scores[1]  # a seeded score repeats
+        assert (scores[0] != scores[2]) == (method == "diffusion")
 
     def test_rpt_only_options_are_refused_for_a_peer(self, synthetic_encoded, pretrained, tmp_path):
         for bad, match in ((dict(init=pretrained), "trains from scratch"), (dict(trainable="head"), "every parameter"),

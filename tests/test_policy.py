@@ -441,6 +441,34 @@ def test_an_episode_runs_the_same_whichever_worker_runs_it_and_after_whatever_ep
     assert outcomes([3, 1], 1) == {1: every[1], 3: every[3]}
 
 
+def test_a_sampling_policy_draws_the_same_noise_for_an_episode_however_the_evaluation_ran():
+    """With a noise seed (a sampling policy's evaluation) torch is seeded per call from the episode and
+    its step: episode 1 draws the same noise after episode 0 as alone; without one it does not. The
+    caller's RNG is left as it was."""
+    from rpt_torchrl.evaluate import run_episodes
+    from rpt_torchrl.keys import EPISODE_KEY
+
+    def draws(episodes, noise_seed):
+        env = batched_policy_env("pick", num_envs=1, episodes=episodes, seed=1_000_000, parallel=False,
+                                 encoder=None, context_length=4)
+        policy = make_policy(ExpertChunkOracle("pick", chunk_size=16, advance=4), chunk_size=16, replan_interval=4)
+        seen = {}
+        policy.register_forward_pre_hook(
+            lambda module, args: seen.setdefault(int(args[0][EPISODE_KEY].reshape(-1)[0]), []).append(float(torch.rand(()))))
+        torch.manual_seed(123)
+        run_episodes(env, policy, episodes=episodes, cameras=(), noise_seed=noise_seed)
+        env.close()
+        return seen
+
+    both, alone = draws([0, 1], 7), draws([1], 7)
+    assert both[1] == alone[1] and both[0] != both[1][:len(both[0])]
+    assert draws([0, 1], None)[1] != draws([1], None)[1]
+    torch.manual_seed(123)  # what draws() seeds before running: the hook's draws are the run's own
+    expected = torch.rand(3)
+    draws([1], 7)
+    assert torch.equal(torch.rand(3), expected)
+
+
 @pytest.mark.parametrize("interval, context_length", [(8, 3), (4, 1)])
 def test_a_frame_schedule_renders_and_encodes_only_the_steps_the_queries_read(interval, context_length):
     """Open-loop chunks under a FrameSchedule: the env renders (and the encoder encodes) only the

@@ -8,14 +8,15 @@ feeds ``DiffusionBCLoss`` the fine-tuning batches with the padded chunk steps ex
 optional DDIM sampler (:func:`reverse_chain`, ``sampler="ddim"``) on TorchRL's schedule and
 score network, the fewer-step sampler Diffusion Policy evaluates with.
 
-Which chunk is executed: rollouts run under TorchRL's ``DETERMINISTIC`` interaction type
-(``rpt-torchrl evaluate``'s default, and the type TorchRL's losses, so the held-out BC loss, run
-under), where the chain starts from zeros, the prior's mean, and adds no noise: the analogue of
-ACT decoding at ``z = 0``. On pick (100 demos, 1008 steps, ``results/diffusion_sampler/pick/``)
-that chunk scores a held-out BC loss of 0.54 with TorchRL's chain; its sampled chunks score 220
-(nothing pulls the chain back from a wrong turn), ours 1.6 with DDPM's steps and the clean
-estimate clipped at 4, 5.5 with DDIM's: a score network trained this briefly is only good near
-the data's centre.
+Which chunk is executed: a sampled one. :class:`DiffusionChunkActor` is evaluated and scored
+under TorchRL's ``RANDOM`` interaction type (its ``default_exploration``), as Diffusion Policy
+runs. Under ``DETERMINISTIC`` the chain starts from zeros and adds no noise; in ``H·A = 128``
+dimensions zero is far from where the prior's samples lie, and once the score network is
+trained that chunk ends off the data: on pick (100 demos, 16 128 steps, squared cosine, DDIM 10)
+its held-out BC loss is 0.244 against 0.097 sampled, and it picked 0 of 50 validation layouts
+where sampling picks about 40% (``results/diffusion_sampler/pick_16x/``). Trained briefly
+(1008 steps, ``results/diffusion_sampler/pick/``) the order was the reverse: zeros 0.54,
+samples 220 with TorchRL's unclipped chain, which is why the clean estimate is clipped.
 
 The DDPM samples one flat vector, so a chunk ``[H, A]`` is diffused as ``H·A`` numbers.
 """
@@ -361,8 +362,9 @@ class DiffusionChunkNet(nn.Module):
 
     Noise: sampling draws from torch's global RNG: the same seed (``torch.manual_seed``),
     inputs and batch give the same chunk; each call otherwise samples a new one. Under
-    :func:`tensordict.nn.set_interaction_type` ``("deterministic")`` (evaluation's default) the
-    chain starts from zeros and adds no noise (repeatable without seeding, but not a sample).
+    :func:`tensordict.nn.set_interaction_type` ``("deterministic")`` the chain starts from zeros
+    and adds no noise (repeatable without seeding, but not a sample; evaluation samples:
+    :attr:`DiffusionChunkActor.default_exploration`).
 
     Args:
         config: the hyper-parameters. Defaults to ``None`` (:class:`DiffusionConfig`'s).
@@ -443,6 +445,10 @@ class DiffusionChunkActor(PeerChunkActor):
     """
 
     method = "diffusion"
+    default_exploration = "random"
+    """Executed and scored sampling (:func:`~rpt_torchrl.evaluate.policy_exploration`), as Diffusion Policy
+    runs: the chain from zeros (TorchRL's ``DETERMINISTIC``) ends off the data once the score network
+    is trained (pick, 100 demos, 16 128 steps: held-out chunk error 0.244 from zeros, 0.097 sampled)."""
 
     def __init__(self, net: DiffusionChunkNet, *, latent_key: NestedKey = CONTEXT_LATENT_KEY,
                  state_key: NestedKey = CONTEXT_STATE_KEY, chunk_key: NestedKey = CHUNK_KEY) -> None:

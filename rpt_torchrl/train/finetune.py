@@ -179,13 +179,17 @@ def bc_loss(actor) -> BCLoss:
 
     ``actor`` is any chunk actor of ours (RPT's or a peer's): the common held-out measure of
     every arm, on the chunk the actor executes (a peer's in eval mode: ACT at ``z = 0``, the
-    diffusion policy's sampled chunk).
+    diffusion policy's sampled chunk), under the interaction type it is evaluated with
+    (:func:`~rpt_torchrl.evaluate.policy_exploration`: the loss's ``deterministic_sampling_mode``).
     """
+    from rpt_torchrl.evaluate import EXPLORATIONS, policy_exploration
+
     with warnings.catch_warnings():
         # TorchRL's LossModule warns about a target-network attribute BCLoss never uses.
         warnings.filterwarnings("ignore", message="The name target_actor_network_params")
         loss = BCLoss(actor, loss_function=StandardizedSquaredError(action_statistics(actor).std))
     loss.set_keys(action=CHUNK_KEY, pad_mask=ACTION_IS_PAD_KEY)
+    loss.deterministic_sampling_mode = EXPLORATIONS[policy_exploration(actor)]
     return loss
 
 
