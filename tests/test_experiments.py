@@ -386,3 +386,26 @@ def test_the_comparison_script_joins_consecutive_layouts_and_keys_rows_by_them(t
     err = capsys.readouterr().err
     assert "join only consecutive layouts" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "t2").exists()
+
+
+def test_rescoring_gives_a_diffusion_run_its_sampled_and_its_zero_start_held_out_loss(tmp_path, synthetic_encoded, monkeypatch):
+    import rescore_held_out
+
+    from rpt_torchrl.cli import main as cli
+    from rpt_torchrl.data.encoded import load_encoded
+
+    run = tmp_path / "diffusion"
+    assert cli(["finetune", "--data", str(synthetic_encoded), "--method", "diffusion", "--episodes", "8", "--epochs", "2",
+                "--batch-size", "8", "--out", str(run), "--quiet", "--config", "hidden_dim=32", "num_steps=20",
+                "beta_end=0.5", "sampler=ddim", "inference_steps=5"]) == 0
+    monkeypatch.setattr(sys, "argv", ["rescore_held_out.py", "--data", str(synthetic_encoded), "--results",
+                                      str(tmp_path / "r"), "--run", f"d={run}"])
+    rescore_held_out.main()
+    row, = json.loads((tmp_path / "r" / "table.json").read_text())["rows"]
+    assert row["exploration"] == "random" and row["executed"] != row["zeros"]
+    data, _ = load_encoded([str(synthetic_encoded)])
+    assert row["executed"] == rescore_held_out.score(str(run), data)["executed"]  # seeded: the same score again
+    monkeypatch.setattr(sys, "argv", ["rescore_held_out.py", "--data", str(synthetic_encoded), "--results",
+                                      str(tmp_path / "r"), "--run", str(run)])
+    with pytest.raises(SystemExit, match="NAME=RUN"):
+        rescore_held_out.main()
