@@ -57,8 +57,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds per point")
     parser.add_argument("--diffusion-config", nargs="*", default=[], metavar="NAME=VALUE",
                         help="DiffusionConfig fields for the diffusion arm (its `finetune --config`), e.g. "
-                             "sampler=ddim inference_steps=10: the default 100-step chain at every query costs "
-                             "~10x the other arms' evaluation on CPU (results/diffusion_sampler/)")
+                             "sampler=ddpm schedule=linear for TorchRL's own 100-step chain, which costs ~10x the "
+                             "default 10 DDIM steps at every query on CPU (results/diffusion_sampler/)")
     parser.add_argument("--diffusion-budget", type=int, default=1, metavar="K",
                         help="the diffusion arm trains K times the other arms' gradient steps (its points are then "
                              "named diffusion_Kx: a different arm); held-out BC loss keeps falling to 16x "

@@ -296,8 +296,11 @@ class TestReverseChain:
 
     def test_a_record_from_before_the_sampler_reads_as_torchrls_chain(self):
         old = {k: v for k, v in DiffusionConfig().to_dict().items()
-               if k not in ("sampler", "inference_steps", "eta", "clip_sample")}
-        assert DiffusionConfig.from_dict(old).sampler == "ddpm"
+               if k not in ("sampler", "inference_steps", "eta", "clip_sample", "schedule")}
+        config = DiffusionConfig.from_dict(old)
+        assert (config.sampler, config.schedule) == ("ddpm", "linear")
+        assert DiffusionConfig.from_dict(DiffusionConfig().to_dict()) == DiffusionConfig()  # today's record: as written
+        assert (DiffusionConfig().sampler, DiffusionConfig().schedule) == ("ddim", "squaredcos")
 
     def test_the_squared_cosine_schedule_is_what_the_chain_and_the_loss_read(self):
         from rpt_torchrl.peers.diffusion import DiffusionChunkNet, squared_cosine_betas
@@ -311,7 +314,7 @@ class TestReverseChain:
         f = [math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2 for u in (0.0, 0.5)]
         middle = f[1] / f[0]
         assert abs(float(torch.prod(1 - betas[:50])) - middle) < 1e-9
-        assert config.terminal_alpha_bar < 1e-6 and DiffusionConfig().terminal_alpha_bar > 1e-6
+        assert config.terminal_alpha_bar < 1e-6 and DiffusionConfig(schedule="linear").terminal_alpha_bar > 1e-6
         # DiffusionBCLoss noises through add_noise: x_t = sqrt(ᾱ_t) x_0 + sqrt(1 - ᾱ_t) ε, with these ᾱ
         clean, t = torch.ones(3, 40), torch.tensor([0, 50, 99])
         noisy, noise = ddpm.add_noise(clean, t)
@@ -325,7 +328,8 @@ class TestReverseChain:
     @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
     def test_the_actor_runs_the_configured_sampler(self, sampler):
         actor, _ = peer("diffusion")
-        actor.net.config = dataclasses.replace(actor.net.config, sampler=sampler, inference_steps=5)
+        linear = {"schedule": "linear"} if sampler == "ddpm" else {}  # TorchRL's chain runs the linear schedule only
+        actor.net.config = dataclasses.replace(actor.net.config, sampler=sampler, inference_steps=5, **linear)
         calls = []
         score = actor.net.diffusion.module.score_network
         handle = score.register_forward_hook(lambda *_: calls.append(1))

@@ -395,7 +395,9 @@ def test_diffusion_sampler_study_on_the_tiny_run(tiny_run, tmp_path):
     sys.path.insert(0, str(EXPERIMENTS))
     from diffusion_sampler import SAMPLERS
 
-    assert [r["sampler"] for r in table["rows"]] == [name for name, _ in SAMPLERS]
+    # the tiny run's diffusion arm has the default squared-cosine schedule, which TorchRL's DDPM step refuses
+    assert [r["sampler"] for r in table["rows"]] == [name for name, f in SAMPLERS if f["sampler"] != "ddpm"]
+    assert "skipped: schedule='squaredcos' with sampler='ddpm'" in done.stdout
     for row in table["rows"]:
         assert all(math.isfinite(row[k]) and row[k] >= 0 for k in
                    ("val_bc_loss_zero_start", "val_bc_loss_sampled", "val_bc_loss_mean_of_8", "ms_per_chunk"))

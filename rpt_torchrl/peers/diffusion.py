@@ -43,6 +43,8 @@ MAX_TERMINAL_ALPHA_BAR = 0.01
 """The most signal ``ᾱ_T`` a schedule may leave at its last step (DDPM's 1000 steps leave 4e-5)."""
 SAMPLERS = ("ddpm", "ddim")
 """``ddpm``: ``DiffusionActor``'s own chain, every step; ``ddim``: :func:`reverse_chain`."""
+RECORD_DEFAULTS = {"sampler": "ddpm", "schedule": "linear"}
+"""What a checkpoint's config record without these fields ran (the defaults until 2026-12-24)."""
 SCHEDULES = ("linear", "squaredcos")
 """``linear``: ``DiffusionActor``'s β from ``beta_start`` to ``beta_end``; ``squaredcos``: Diffusion
 Policy's squared-cosine ᾱ (Nichol & Dhariwal, 2021), :func:`squared_cosine_betas`."""
@@ -86,9 +88,9 @@ class DiffusionConfig:
         schedule: ``"linear"`` (β from ``beta_start`` to ``beta_end``, ``DiffusionActor``'s) or
             ``"squaredcos"`` (Diffusion Policy's; ``beta_start`` and ``beta_end`` unused), written
             into the actor's schedule buffers, which its chain, :func:`reverse_chain` and
-            ``DiffusionBCLoss`` all read (``SCHEDULES``). Defaults to ``"linear"``, the better of the
-            two at 1008 fine-tuning steps on pick (held-out BC loss 0.65 vs 0.89); at 4× and 16× the
-            steps ``squaredcos`` is (0.26, 0.14; ``results/peer_search/pick/diffusion_budget.md``).
+            ``DiffusionBCLoss`` all read (``SCHEDULES``). Defaults to ``"squaredcos"``: sampled, as
+            the policy is evaluated, its held-out BC loss on pick (100 demos) is 0.232 at 4 032 steps
+            and 0.097 at 16 128, against linear's 0.237 at 4 032 (``results/peer_search/pick/rescored/``).
         hidden_dim: width of the score network. Defaults to ``512``, the held-out BC loss's choice
             among 256 / 512 wide, 3 / 6 blocks and lr 1e-4 / 4e-4 / 1e-3
             (``experiments/peer_search.py``, ``results/peer_search/pick/``).
@@ -97,9 +99,9 @@ class DiffusionConfig:
         dropout: dropout inside each block. Defaults to ``0.0``.
         sampler: ``"ddpm"``, TorchRL's ``DiffusionActor`` chain over every step, or ``"ddim"``,
             :func:`reverse_chain` over ``inference_steps`` with the clean estimate clipped
-            (``SAMPLERS``). Defaults to ``"ddpm"``: on pick's held-out demonstrations its chunk
-            from the prior mean scores 0.54, DDIM's 0.61 at 100 steps and 0.63 at 10 (10× fewer
-            score-network calls; ``results/diffusion_sampler/pick/``).
+            (``SAMPLERS``). Defaults to ``"ddim"``: sampled, TorchRL's unclipped chain diverges (held-out
+            BC loss 220 on pick at 1008 steps, DDIM-10 clipped 5.7; ``results/diffusion_sampler/pick/``),
+            and it runs 10× fewer score-network calls. ``"ddpm"`` needs ``schedule="linear"``.
         inference_steps: DDIM's steps, evenly spaced over the ``num_steps`` (``ddim`` only).
             Defaults to ``10``.
         eta: DDIM's noise between steps when sampling: ``0`` none, ``1`` DDPM's posterior
@@ -112,7 +114,7 @@ class DiffusionConfig:
     Examples:
         >>> DiffusionConfig().terminal_alpha_bar < 1e-4
         True
-        >>> DiffusionConfig(beta_start=1e-4, beta_end=0.02)  # doctest: +ELLIPSIS
+        >>> DiffusionConfig(schedule="linear", beta_start=1e-4, beta_end=0.02)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
         ValueError: num_steps=100, beta 0.0001..0.02 end the forward process at alpha_bar=0.364, not in noise ...
@@ -125,12 +127,12 @@ class DiffusionConfig:
     num_steps: int = 100
     beta_start: float = 1e-3
     beta_end: float = 0.2
-    schedule: str = "linear"
+    schedule: str = "squaredcos"
     hidden_dim: int = 512
     num_blocks: int = 3
     time_embed_dim: int = 64
     dropout: float = 0.0
-    sampler: str = "ddpm"
+    sampler: str = "ddim"
     inference_steps: int = 10
     eta: float = 0.0
     clip_sample: float | None = 4.0
@@ -145,7 +147,7 @@ class DiffusionConfig:
         if self.schedule == "squaredcos" and self.sampler == "ddpm":
             raise ValueError("schedule='squaredcos' with sampler='ddpm': TorchRL's DDPM step divides by sqrt(alpha_t) "
                              "(0.03 at the last step of this schedule) without clipping and diverges; set sampler=ddim "
-                             "(clip_sample keeps its clean estimate bounded).")
+                             "(clip_sample keeps its clean estimate bounded), or schedule=linear for TorchRL's chain.")
         if self.inference_steps > self.num_steps:
             raise ValueError(f"inference_steps={self.inference_steps} > num_steps={self.num_steps}: the reverse "
                              f"chain visits a subset of the training steps; set inference_steps <= {self.num_steps}.")
@@ -186,12 +188,13 @@ class DiffusionConfig:
     def from_dict(cls, fields: dict[str, Any]) -> DiffusionConfig:
         """The inverse of :meth:`to_dict`; unknown fields are an error that names them.
 
-        A record from before the sampler fields ran TorchRL's chain: the default ``sampler``.
+        A record from before the sampler and schedule fields ran TorchRL's chain on the linear
+        schedule (the defaults then): it reads as ``sampler="ddpm"``, ``schedule="linear"``.
         """
         unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"unknown DiffusionConfig fields {unknown}.")
-        return cls(**fields)
+        return cls(**{**RECORD_DEFAULTS, **fields})
 
 
 def sampled_steps(num_steps: int, inference_steps: int) -> list[int]:
