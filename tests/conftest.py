@@ -146,4 +146,10 @@ def check_frame_schedule(make, cameras, *, steps: int = 10) -> None:
 def pytest_collection_modifyitems(config, items):
     # Long checks first: under pytest-xdist the tests that start last decide when the run ends, so the
     # short ones fill in around the long ones rather than after them (a stable sort keeps file order).
+    # `--dist loadgroup` (pyproject addopts) hands out one test at a time, so the long ones spread over
+    # every worker; xdist's default `load` sent the first quarter of the list, every long test, to one.
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    for item in items:
+        # The tiny pipeline run (minutes to build, module-scoped) is built once: its tests share a worker.
+        if "tiny_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("tiny_run"))
