@@ -135,7 +135,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     import shlex
 
     from rpt_torchrl.data import CollectConfig, collect
-    from rpt_torchrl.data.collect import CollectionInterrupted
+    from rpt_torchrl.data.collection import CollectionInterrupted
     from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise
 
     config = CollectConfig(
@@ -172,7 +172,7 @@ def _command_line() -> str:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from rpt_torchrl.data.collect import CollectionInterrupted
+    from rpt_torchrl.data.collection import CollectionInterrupted
     from rpt_torchrl.data.lerobot import LeRobotImportConfig, import_lerobot
 
     config = LeRobotImportConfig(cameras=args.cameras, state=args.state, action=args.action, fps=args.fps,
@@ -738,7 +738,7 @@ def build_parser() -> argparse.ArgumentParser:
 HIDDEN_WARNINGS: tuple[tuple[type[Warning], str], ...] = (
     # TorchRL 0.15 announces a new default for collectors that sync policy weights to their
     # workers; the scripted expert has none to sync. Passing the scheme explicitly in
-    # data/collect.py silences it but, with torchrl 0.15, leaves the process hanging at exit.
+    # data/collection.py silences it but, with torchrl 0.15, leaves the process hanging at exit.
     (FutureWarning, r"SharedMemWeightSyncScheme was created without `atomic`"),
 )
 """``(category, message regex)`` of the library warnings the command line does not print (a

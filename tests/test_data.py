@@ -166,7 +166,7 @@ class TestInterrupt:
 
     def test_ctrl_c_keeps_the_finished_episodes_and_a_rerun_completes(self, state_dataset, tmp_path, capsys,
                                                                        monkeypatch):
-        collect_module = importlib.import_module("rpt_torchrl.data.collect")  # the name `collect` is the function
+        collect_module = importlib.import_module("rpt_torchrl.data.collection")
         from rpt_torchrl.cli import main
 
         update, kept = collect_module._Progress.update, []
@@ -201,7 +201,7 @@ class TestInterrupt:
     def test_killed_between_meta_json_and_cleanup_stores_nothing_twice(self, tmp_path, monkeypatch):
         import shutil
 
-        collect_module = importlib.import_module("rpt_torchrl.data.collect")  # the name `collect` is the function
+        collect_module = importlib.import_module("rpt_torchrl.data.collection")
 
         config = CollectConfig("destack", 2, from_pixels=False)
         reference = collect(config, tmp_path / "ref", progress=False)

@@ -10,7 +10,7 @@ setting that moved the policy (``results/rl_finetune/``).
 This module is the collection half: the fine-tuned :class:`~rpt_torchrl.models.ActionChunkActor`
 runs inside the collection env exactly as it is evaluated (queried every step, its chunks
 temporally ensembled, by the same :class:`~rpt_torchrl.agents.BasePolicyTransform` RL fine-tuning
-builds on), behind the frozen vision, and :func:`~rpt_torchrl.data.collect` stores its episodes in
+builds on), behind the frozen vision, and :func:`~rpt_torchrl.data.collection.collect` stores its episodes in
 the expert's dataset format (frames, state, action, success), so ``rpt-torchrl encode`` and
 ``rpt-torchrl finetune`` take them as they take demonstrations::
 
@@ -61,7 +61,7 @@ def policy_inputs(policy_run: str | os.PathLike) -> dict[str, Any]:
 
 
 def actor_rollouts(config) -> tuple[TensorDictModuleBase, Any, tuple]:
-    """The pieces :func:`~rpt_torchrl.data.collect` runs a ``config.policy`` collection with:
+    """The pieces :func:`~rpt_torchrl.data.collection.collect` runs a ``config.policy`` collection with:
     ``(policy, env factory taking ``episode_ids=``, keys not stored)``.
 
     The env is :func:`~rpt_torchrl.policy.policy_env` with the frozen actor in it

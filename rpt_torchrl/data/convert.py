@@ -166,7 +166,7 @@ def write_dataset(out: str | os.PathLike, episodes: Sequence[tuple[Any, Callable
         DatasetError: ``out`` holds another dataset or another import's shards.
         CollectionInterrupted: on Ctrl-C, once the finished episodes are stored.
     """
-    from rpt_torchrl.data.collect import CollectionInterrupted
+    from rpt_torchrl.data.collection import CollectionInterrupted
 
     out = pathlib.Path(out)
     prepare_out(out, command=what)

@@ -23,6 +23,9 @@ from rpt_torchrl.errors import DatasetError  # noqa: F401  -- re-exported
 
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
+DEFAULT_IMAGE_SIZE = 128
+"""Camera image side (pixels) of a dataset whose collection or import does not name one (a ``policy``
+collection takes the policy's)."""
 
 
 def statistics(tensor: torch.Tensor) -> dict[str, list[float]]:

@@ -6,7 +6,7 @@ folder renamed into place (:func:`~rpt_torchrl.atomic.atomic_directory`) holding
 kill loses only the episode in flight; a rerun reads the shards back (:func:`read_shards`) and
 does only what is missing. At the end :func:`consolidate` writes one ``data-<version>`` memmap
 with the episodes in id order; the caller then writes ``meta.json``, last.
-``rpt-torchrl collect`` (:mod:`rpt_torchrl.data.collect`) and every import
+``rpt-torchrl collect`` (:mod:`rpt_torchrl.data.collection`) and every import
 (:mod:`rpt_torchrl.data.convert`) use these functions.
 """
 

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from rpt_torchrl.data.collect import DEFAULT_IMAGE_SIZE
 from rpt_torchrl.data.convert import RESAMPLING_RULE, check_finite, episode_rows, frame_selection, resize_frames, \
     write_dataset
+from rpt_torchrl.data.format import DEFAULT_IMAGE_SIZE
 from rpt_torchrl.data.lerobot.recipes import RECIPES, Recipe
 from rpt_torchrl.data.lerobot.source import IMAGE_DTYPES, LeRobotSource
 from rpt_torchrl.errors import DatasetError

@@ -26,7 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.data.episodes import EpisodeSeeder
-from rpt_torchrl.data.format import FORMAT_VERSION, META_FILE, read_meta, statistics
+from rpt_torchrl.data.format import DEFAULT_IMAGE_SIZE, FORMAT_VERSION, META_FILE, read_meta, statistics
 from rpt_torchrl.data.shards import consolidate, next_shard, prepare_out, read_shards, write_shard
 from rpt_torchrl.errors import DatasetError
 from rpt_torchrl.expert import DEFAULT_NOISE, ExpertNoise, make_expert
@@ -35,8 +35,6 @@ from rpt_torchrl.keys import ACTION_KEY, EPISODE_KEY, STATE_KEY
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_IMAGE_SIZE = 128
-"""Camera image side (pixels) of a collection that does not name one (a ``policy`` collection takes the policy's)."""
 
 _DROPPED_KEYS = (("next", "observation", "image"), ("next", "privileged"), ("next", EPISODE_KEY), "collector")
 """Not stored: next-step images and poses repeat the following row; collector bookkeeping."""
