@@ -505,7 +505,7 @@ def _pretrain_vision_options(parser: argparse.ArgumentParser) -> None:
 
     d = MAEConfig()
     parser.add_argument("--data", nargs="+", required=True, help="dataset directories with camera images")
-    parser.add_argument("--out", required=True, help="encoder file to write (and OUT.loss.png beside it)")
+    parser.add_argument("--out", required=True, help="encoder file to write (and its loss curve beside it: encoder.pt -> encoder.loss.png)")
     parser.add_argument("--arch", default=d.arch, choices=list(ARCHS), help="the ViT's named architecture")
     parser.add_argument("--depth", type=int, default=d.depth,
                         help="Transformer blocks (half of vit_tiny's by default, to fit a CPU; 0: the arch's own)")

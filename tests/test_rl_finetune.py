@@ -228,6 +228,7 @@ def test_group_advantages_train_the_residual_policy_without_a_critic():
 @pytest.mark.slow
 def test_rl_finetune_trains_resumes_and_evaluates_through_the_cli(bc_run, tmp_path):
     from rpt_torchrl.cli import main
+    from rpt_torchrl.machine import machine_description
     from rpt_torchrl.train.checkpoint import load_checkpoint
 
     out = tmp_path / "rl"
@@ -255,6 +256,7 @@ def test_rl_finetune_trains_resumes_and_evaluates_through_the_cli(bc_run, tmp_pa
     assert all(h["exploration_scale"] > 0 for h in history)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["finished"] and (out / "progress.png").exists()
+    assert summary["machine"] == machine_description()  # its steps per second depend on it
     # each start of the collector practised on a fresh block of layouts, recorded
     ranges = summary["seed_ranges"]
     assert [r[0] for r in ranges] == [RL_SEED, RL_SEED + 1_000_000, RL_SEED + 2_000_000]

@@ -47,6 +47,7 @@ from rpt_torchrl.agents.group_advantage import GroupRelativeAdvantage
 from rpt_torchrl.agents.residual import deciding_steps, residual_actor, residual_transforms, value_network
 from rpt_torchrl.atomic import write_json_atomic
 from rpt_torchrl.keys import EPISODE_KEY, SUCCESS_KEY
+from rpt_torchrl.machine import machine_description
 
 RL_SEED = 2_000_000
 """Base seed of RL fine-tuning's training layouts (a resumed run moves on by :data:`SEEDS_PER_START`)."""
@@ -424,7 +425,8 @@ def _summary(out: pathlib.Path, record: dict[str, Any], config: RLConfig, *, fin
     summary = {"kind": "rl_finetune", "finished": finished, "iterations": len(history),
                "total_iterations": config.iterations, "frames": record["frames"],
                "first": history[0] if history else None, "last": history[-1] if history else None,
-               "seed_ranges": record["seed_ranges"]}
+               "seed_ranges": record["seed_ranges"],
+               "machine": machine_description()}  # as every training summary: steps per second depend on it
     if finished:
         write_json_atomic(out / "summary.json", summary)
     return summary
