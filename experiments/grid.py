@@ -23,6 +23,8 @@ import pathlib
 import shlex
 import subprocess
 import sys
+import threading
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -182,12 +184,19 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
         return
     log_dir.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    printing = threading.Lock()
+
+    def say(job: Job, text: str) -> None:
+        # one write under a lock: print() from parallel jobs' threads can interleave two lines into one
+        with printing:
+            sys.stdout.write(f"[{time.strftime('%H:%M:%S')}] {job.name}: {text}\n")
+            sys.stdout.flush()
 
     def run(job: Job) -> str | None:
         for step in job.steps:
             if step.finished():
                 continue
-            print(f"[{time.strftime('%H:%M:%S')}] {job.name}: {step.command}", flush=True)
+            say(job, step.command)
             if dry_run:
                 continue
             with open(log_dir / f"{job.name}.log", "a") as log:
@@ -196,7 +205,7 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
                 code = subprocess.call(step.argv, stdout=log, stderr=subprocess.STDOUT, env=env)
             if code != 0:
                 return f"{job.name}: `{step.command}` exited {code} (see {log_dir / job.name}.log)"
-        print(f"[{time.strftime('%H:%M:%S')}] {job.name}: done", flush=True)
+        say(job, "done")
         if on_done is not None and not dry_run:
             on_done(job)
         return None

@@ -3,6 +3,7 @@ tests/test_pipeline.py on the tiny pipeline's output."""
 
 import json
 import pathlib
+import re
 import sys
 
 import pytest
@@ -48,6 +49,23 @@ def test_jobs_run_in_order_and_failures_are_named(tmp_path):
     grid.run_jobs([grid.Job("again", ok.steps[:1])], parallel=1, log_dir=tmp_path / "logs")
     assert marker.read_text() == "one\ntwo\n"
 
+
+
+def test_parallel_jobs_print_whole_lines(tmp_path, capsys):
+    # the experiment tests read the planned commands back from these lines, one job per line; a tiny
+    # switch interval makes the threads change places as often as a loaded machine does
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    jobs = [grid.Job(f"job{i}", [grid.Step(["echo", f"step{k}", "x" * 200], tmp_path / "never") for k in range(3)])
+            for i in range(200)]
+    try:
+        grid.run_jobs(jobs, parallel=8, log_dir=tmp_path / "logs", dry_run=True)
+    finally:
+        sys.setswitchinterval(interval)
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 200 * 4
+    pattern = re.compile(r"\[\d\d:\d\d:\d\d\] job\d+: (echo step\d x{200}|done)")
+    assert [line for line in lines if not pattern.fullmatch(line)] == []
 
 def test_results_list_unmeasured_points(tmp_path):
     run = tmp_path / "point"
