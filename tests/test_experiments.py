@@ -67,6 +67,7 @@ def test_parallel_jobs_print_whole_lines(tmp_path, capsys):
     pattern = re.compile(r"\[\d\d:\d\d:\d\d\] job\d+: (echo step\d x{200}|done)")
     assert [line for line in lines if not pattern.fullmatch(line)] == []
 
+
 def test_results_list_unmeasured_points(tmp_path):
     run = tmp_path / "point"
     (run / "eval").mkdir(parents=True)
