@@ -18,13 +18,14 @@ import concurrent.futures
 import dataclasses
 import json
 import math
+import multiprocessing
+import multiprocessing.forkserver
 import os
 import pathlib
 import shlex
 import subprocess
 import sys
 import threading
-import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -171,6 +172,73 @@ def scaled_epochs(epochs: int, demos: int, reference: int) -> int:
     return max(epochs, math.ceil(epochs * reference / demos))
 
 
+# What every `rpt-torchrl` process imports first (~6-10 s of CPU on 2 cores, a third of it torch._dynamo,
+# which tensordict loads): a forkserver imports it once and each step forks from it instead.
+CLI_PRELOAD = ("torch", "tensordict", "torchrl", "rpt_torchrl.cli", "rpt_torchrl.train")
+STEP_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # one thread per step: jobs run side by side
+_cli_server: multiprocessing.context.ForkServerContext | None = None
+_cli_server_lock = threading.Lock()
+
+
+def _cli_forkserver() -> multiprocessing.context.ForkServerContext:
+    """The forkserver of ``rpt-torchrl`` steps, started on first use with :data:`STEP_ENV` in its
+    environment: torch fixes its thread count when it is imported, so the server's is every step's."""
+    global _cli_server
+    with _cli_server_lock:
+        if _cli_server is None:
+            context = multiprocessing.get_context("forkserver")
+            # not the default ["__main__"], the experiment script (a step still imports it, guarded by
+            # `if __name__ == "__main__"`, as multiprocessing does for every child)
+            context.set_forkserver_preload(list(CLI_PRELOAD))
+            saved = {name: os.environ.get(name) for name in STEP_ENV}
+            os.environ.update(STEP_ENV)
+            try:
+                multiprocessing.forkserver.ensure_running()
+            finally:
+                for name, value in saved.items():
+                    if value is None:
+                        del os.environ[name]
+                    else:
+                        os.environ[name] = value
+            _cli_server = context
+        return _cli_server
+
+
+def _cli_step(argv: Sequence[str], log_path: str, env: dict[str, str]) -> None:
+    """A forked step: ``rpt-torchrl argv[1:]`` as its console script would run it, output to ``log_path``."""
+    import atexit
+
+    os.environ.clear()
+    os.environ.update(env)
+    with open(log_path, "ab") as log:
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+    sys.argv = list(argv)
+    from rpt_torchrl.cli import main
+
+    try:
+        code = main(list(argv[1:]))
+    finally:
+        # a forked process leaves through os._exit: the exit handlers an interpreter runs at its end run here
+        atexit._run_exitfuncs()
+    sys.exit(code)
+
+
+def call_step(argv: Sequence[str], log_path: pathlib.Path, env: dict[str, str]) -> int:
+    """Runs one step's command with its output appended to ``log_path``; returns its exit code.
+
+    ``rpt-torchrl`` commands fork from a server that has imported the CLI's heavy modules once
+    (:data:`CLI_PRELOAD`); anything else runs as a subprocess.
+    """
+    if argv[0] != "rpt-torchrl":
+        with open(log_path, "a") as log:
+            return subprocess.call(list(argv), stdout=log, stderr=subprocess.STDOUT, env=env)
+    process = _cli_forkserver().Process(target=_cli_step, args=(list(argv), str(log_path), env))
+    process.start()
+    process.join()
+    return process.exitcode
+
+
 def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_run: bool = False,
              report_only: bool = False, on_done: Callable[[Job], None] | None = None) -> None:
     """Runs the jobs, ``parallel`` at a time, each step's output to ``log_dir/<job>.log``.
@@ -183,7 +251,7 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
     if report_only:
         return
     log_dir.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, **STEP_ENV}
     printing = threading.Lock()
 
     def say(job: Job, text: str) -> None:
@@ -201,8 +269,7 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
                 continue
             with open(log_dir / f"{job.name}.log", "a") as log:
                 log.write(f"\n$ {step.command}\n")
-                log.flush()
-                code = subprocess.call(step.argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+            code = call_step(step.argv, log_dir / f"{job.name}.log", env)
             if code != 0:
                 return f"{job.name}: `{step.command}` exited {code} (see {log_dir / job.name}.log)"
         say(job, "done")
