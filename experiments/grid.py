@@ -19,6 +19,7 @@ import dataclasses
 import json
 import math
 import multiprocessing
+import multiprocessing.connection
 import multiprocessing.forkserver
 import os
 import pathlib
@@ -178,6 +179,9 @@ CLI_PRELOAD = ("torch", "tensordict", "torchrl", "rpt_torchrl.cli", "rpt_torchrl
 STEP_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # one thread per step: jobs run side by side
 _cli_server: multiprocessing.context.ForkServerContext | None = None
 _cli_server_lock = threading.Lock()
+# Process.start() polls every other child, and a forkserver child's exit code can be read only once
+# (CPython gh-130895): a start racing another thread's join() can turn a finished step's code into 255
+_step_lock = threading.Lock()
 
 
 def _cli_forkserver() -> multiprocessing.context.ForkServerContext:
@@ -208,6 +212,7 @@ def _cli_step(argv: Sequence[str], log_path: str, env: dict[str, str]) -> None:
     """A forked step: ``rpt-torchrl argv[1:]`` as its console script would run it, output to ``log_path``."""
     import atexit
 
+    multiprocessing.set_start_method(None, force=True)  # as unset as in a fresh process, not "forkserver"
     os.environ.clear()
     os.environ.update(env)
     with open(log_path, "ab") as log:
@@ -234,8 +239,11 @@ def call_step(argv: Sequence[str], log_path: pathlib.Path, env: dict[str, str]) 
         with open(log_path, "a") as log:
             return subprocess.call(list(argv), stdout=log, stderr=subprocess.STDOUT, env=env)
     process = _cli_forkserver().Process(target=_cli_step, args=(list(argv), str(log_path), env))
-    process.start()
-    process.join()
+    with _step_lock:
+        process.start()
+    multiprocessing.connection.wait([process.sentinel])
+    with _step_lock:
+        process.join()
     return process.exitcode
 
 
