@@ -27,6 +27,13 @@ TASKS = sorted(ALOHA_TASKS)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def _seeded_random_actions():
+    # Random joint targets over the whole control range can make the ALOHA physics diverge within a few
+    # steps (dm_control's PhysicsError, mjWARN_BADQACC; README "ALOHA"): the random rollouts here are seeded.
+    torch.manual_seed(0)
+
+
 def _version(text: str) -> tuple[int, ...]:
     return tuple(int(part) for part in text.split(".")[:3] if part.isdigit())
 
