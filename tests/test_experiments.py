@@ -50,8 +50,6 @@ def test_jobs_run_in_order_and_failures_are_named(tmp_path):
     assert marker.read_text() == "one\ntwo\n"
 
 
-
-
 def test_cli_steps_fork_from_a_server_that_imported_the_cli(tmp_path):
     # the step's own output and exit code, as a subprocess would give them; a one-line error for bad input
     helped = grid.Job("help", [grid.Step(["rpt-torchrl", "finetune", "--help"], tmp_path / "never")])
@@ -64,6 +62,7 @@ def test_cli_steps_fork_from_a_server_that_imported_the_cli(tmp_path):
         grid.run_jobs([bad], parallel=1, log_dir=tmp_path / "logs")
     log = (tmp_path / "logs" / "bad.log").read_text()
     assert f"$ rpt-torchrl finetune --data {missing} --init scratch" in log and str(missing) in log.splitlines()[-1]
+
 
 def test_parallel_jobs_print_whole_lines(tmp_path, capsys):
     # the experiment tests read the planned commands back from these lines, one job per line; a tiny
