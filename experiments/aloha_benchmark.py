@@ -8,7 +8,9 @@ on them and evaluated on ``--eval-episodes`` unseen seeded layouts (1 000 000 on
 gym-aloha's ``seed=s`` layout), each training seed on the same layouts:
 
 - ``rpt``: fine-tuned from that pre-training; ``scratch``: the same network untrained;
-- ``act``, ``diffusion``: TorchRL's ACT and diffusion policy on the same frozen latents and state.
+- ``act``, ``diffusion``: TorchRL's ACT and diffusion policy on the same frozen latents and state,
+  the diffusion policy at ``--diffusion-budget`` times the other arms' steps (its search's 16 by
+  default, :data:`rpt_torchrl.peers.STEP_BUDGETS`; its points are then ``diffusion_16x``).
 
 The table pools each arm's seeds (two-level bootstrap; Wilson for one seed), gives every arm's
 difference to RPT on the shared layouts, and sets the published figures beside ours
@@ -89,6 +91,7 @@ def main() -> None:
     parser.add_argument("--mae-steps", type=int, default=600, help="MAE steps of the shared encoder")
     parser.add_argument("--pretrain-epochs", type=int, default=8)
     parser.add_argument("--context-length", type=int, default=8)
+    grid.diffusion_budget_argument(parser)
     parser.set_defaults(eval_episodes=200, epochs=16, temporal_ensemble=0.01, mask_past=[])
     args = parser.parse_args()
     work, results = pathlib.Path(args.work), pathlib.Path(args.results)
@@ -103,16 +106,18 @@ def main() -> None:
         scratch_config = ([] if args.dry_run and not (task_work / "pretrain" / "checkpoint.pt").exists()
                           else grid.trunk_overrides(task_work / "pretrain"))
         jobs, runs, job_runs = [], {}, {}
+        label = {arm: grid.arm_label(arm, args.diffusion_budget) for arm in args.arms}
         for seed in args.seeds:
             for arm in args.arms:
-                run = task_work / (arm if seed == 0 else f"{arm}_seed{seed}")
+                run = task_work / (label[arm] if seed == 0 else f"{label[arm]}_seed{seed}")
                 grid.restore_point(run, points)
                 jobs.append(grid.Job(f"{task}_{run.name}", grid.finetune_steps(
                     data=[work / "encoded" / task], init=task_work / "pretrain" if arm == "rpt" else "scratch",
-                    run=run, task=task, episodes=args.demos, epochs=args.epochs, eval_episodes=args.eval_episodes,
+                    run=run, task=task, episodes=args.demos, eval_episodes=args.eval_episodes,
+                    epochs=args.epochs * (args.diffusion_budget if arm == "diffusion" else 1),
                     seed=seed, method=arm if arm in ("act", "diffusion") else "rpt",
                     config=scratch_config if arm == "scratch" else (), temporal_ensemble=args.temporal_ensemble)))
-                runs.setdefault((arm, args.demos), []).append(run)
+                runs.setdefault((label[arm], args.demos), []).append(run)
                 job_runs[jobs[-1].name] = run
         grid.run_point_jobs(jobs, job_runs, points, args, log_dir=work / "logs")
         if args.dry_run:
@@ -122,13 +127,16 @@ def main() -> None:
         published = "\n".join(f"- {line}" for line in PUBLISHED[task])
         compare.write_comparison(
             task_results, title=f"ALOHA {task.removeprefix('aloha_')}: {', '.join(args.arms)} from {args.demos} "
-                                f"scripted demonstrations", x_name="demos", flags=flags, arms=args.arms,
-            xs=[args.demos], reference=args.arms[0], argv=argv, machine=machine_description(),
+                                f"scripted demonstrations", x_name="demos", flags=flags,
+            arms=[label[arm] for arm in args.arms], xs=[args.demos], reference=label[args.arms[0]], argv=argv,
+            machine=machine_description(),
             commands=[step.command for job in [*prep, *jobs] for step in job.steps],
             notes=f"Published on the same simulation:\n\n{published}\n\nOurs: cameras {', '.join(args.cameras)} at "
                   f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of 16 actions "
                   f"with temporal ensembling (0.01), 400-step episodes, training seeds "
-                  f"{', '.join(map(str, args.seeds))}.",
+                  f"{', '.join(map(str, args.seeds))}."
+                  + (f" {label['diffusion']}: the diffusion policy at {args.diffusion_budget}x the other arms' "
+                     f"{args.epochs} epochs." if label.get("diffusion", "diffusion") != "diffusion" else ""),
             encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
 
 

@@ -116,6 +116,38 @@ def common_arguments(parser: argparse.ArgumentParser, *, name: str) -> None:
                         help="write the table from the points finished so far, run nothing")
 
 
+def diffusion_budget_argument(parser: argparse.ArgumentParser) -> None:
+    """``--diffusion-budget K``: the diffusion arm trains ``K`` times the other arms' gradient steps;
+    by default its budget search's choice (:data:`rpt_torchrl.peers.STEP_BUDGETS`, as the pipeline)."""
+    from rpt_torchrl.peers import STEP_BUDGETS
+
+    def budget(text: str) -> int:
+        if not text.isdigit() or int(text) < 1:
+            raise argparse.ArgumentTypeError(f"must be a whole number of times the other arms' steps, at least 1; "
+                                             f"got {text!r}")
+        return int(text)
+
+    parser.add_argument("--diffusion-budget", type=budget, default=STEP_BUDGETS["diffusion"], metavar="K",
+                        help="the diffusion arm trains K times the other arms' gradient steps; its points are then "
+                             "named diffusion_Kx, a different arm (default: %(default)s, its budget search's choice: "
+                             "results/peer_search/pick/rescored/)")
+
+
+def arm_label(arm: str, diffusion_budget: int, diffusion_ema: float | None = None) -> str:
+    """The arm's name in run directories and tables: ``diffusion_<K>x`` when it trains ``K`` times longer,
+    ``_ema`` when it keeps a moving average of its weights (each a different arm, with its own points).
+
+    Examples:
+        >>> arm_label("diffusion", 16), arm_label("diffusion", 1), arm_label("act", 16)
+        ('diffusion_16x', 'diffusion', 'act')
+        >>> arm_label("diffusion", 4, 0.9999), arm_label("diffusion", 1, 0.9999), arm_label("rpt", 4, 0.9999)
+        ('diffusion_4x_ema', 'diffusion_ema', 'rpt')
+    """
+    if arm != "diffusion":
+        return arm
+    return arm + (f"_{diffusion_budget}x" if diffusion_budget > 1 else "") + ("_ema" if diffusion_ema else "")
+
+
 def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike, run: pathlib.Path, task: str,
                    episodes: int, epochs: int, eval_episodes: int, trainable: str = "all",
                    config: Sequence[str] = (), workers: int = 1, temporal_ensemble: float | None = None,

@@ -5,7 +5,8 @@ of ``--task`` and evaluate on ``--eval-episodes`` unseen layouts, the same layou
 and seed. Arms: ``rpt`` (the ``--base`` pipeline's pre-training), ``scratch`` (the same trunk
 untrained), and TorchRL's ``act`` and ``diffusion`` on the same frozen latents and state
 (:mod:`rpt_torchrl.peers`, at their defaults, which ``experiments/peer_search.py`` chose; the
-diffusion arm sampled as ``--diffusion-config`` says). Fewer
+diffusion arm sampled as ``--diffusion-config`` says, at ``--diffusion-budget`` times the other arms'
+steps, by default its search's 16, as the pipeline: :data:`rpt_torchrl.peers.STEP_BUDGETS`). Fewer
 demonstrations get proportionally more epochs (:func:`grid.scaled_epochs`), so every point has
 the same gradient steps. A task the base run did not collect (stack) is collected and encoded
 with the base run's encoder first. The table pools each point's seeds (two-level bootstrap
@@ -30,21 +31,6 @@ import grid  # noqa: E402
 ARMS = ("rpt", "scratch", "act", "diffusion")
 
 
-def arm_label(arm: str, diffusion_budget: int, diffusion_ema: float | None = None) -> str:
-    """The arm's name in run directories and tables: ``diffusion_<K>x`` when it trains ``K`` times longer,
-    ``_ema`` when it keeps a moving average of its weights (each a different arm, with its own points).
-
-    Examples:
-        >>> arm_label("diffusion", 16), arm_label("diffusion", 1), arm_label("act", 16)
-        ('diffusion_16x', 'diffusion', 'act')
-        >>> arm_label("diffusion", 4, 0.9999), arm_label("diffusion", 1, 0.9999), arm_label("rpt", 4, 0.9999)
-        ('diffusion_4x_ema', 'diffusion_ema', 'rpt')
-    """
-    if arm != "diffusion":
-        return arm
-    return arm + (f"_{diffusion_budget}x" if diffusion_budget > 1 else "") + ("_ema" if diffusion_ema else "")
-
-
 def run_name(arm: str, demos: int, seed: int) -> str:
     return f"{arm}_{demos}" if seed == 0 else f"{arm}_{demos}_seed{seed}"
 
@@ -59,16 +45,11 @@ def main() -> None:
                         help="DiffusionConfig fields for the diffusion arm (its `finetune --config`), e.g. "
                              "sampler=ddpm schedule=linear for TorchRL's own 100-step chain, which costs ~10x the "
                              "default 10 DDIM steps at every query on CPU (results/diffusion_sampler/)")
-    parser.add_argument("--diffusion-budget", type=int, default=1, metavar="K",
-                        help="the diffusion arm trains K times the other arms' gradient steps (its points are then "
-                             "named diffusion_Kx: a different arm); held-out BC loss keeps falling to 16x "
-                             "(results/peer_search/pick/diffusion_budget.md)")
+    grid.diffusion_budget_argument(parser)
     parser.add_argument("--diffusion-ema", type=float, default=None, metavar="DECAY",
                         help="the diffusion arm keeps a moving average of its weights (its `finetune --ema`), as "
                              "Diffusion Policy does; its points are then named ..._ema (default: none)")
     args = parser.parse_args()
-    if args.diffusion_budget < 1:
-        parser.error(f"--diffusion-budget must be at least 1; got {args.diffusion_budget}")
     paths = grid.resolve_defaults(args)
     work, results = pathlib.Path(args.work) / args.task, pathlib.Path(args.results) / args.task
 
@@ -78,7 +59,7 @@ def main() -> None:
     arm_config = {"rpt": (), "scratch": grid.trunk_overrides(paths["pretrain"]), "act": (),
                   "diffusion": tuple(args.diffusion_config)}
     points = results / "points"  # finished points, committed: a later session does not train them again
-    label = {arm: arm_label(arm, args.diffusion_budget, args.diffusion_ema) for arm in args.arms}
+    label = {arm: grid.arm_label(arm, args.diffusion_budget, args.diffusion_ema) for arm in args.arms}
     jobs, runs = [], {}
     # seed-major order: a stopped run has every point at its first seeds before any at the last
     for seed in args.seeds:

@@ -203,7 +203,8 @@ def _cmd_pipeline(args: argparse.Namespace) -> int:
     from rpt_torchrl.pipeline import run_pipeline
 
     report = run_pipeline(args.out, preset=args.preset, task=args.task, encoder=args.encoder, seed=args.seed,
-                          arms=args.arms, parallel_arms=args.parallel_arms, progress=not args.quiet, echo=print,
+                          arms=args.arms, parallel_arms=args.parallel_arms,
+                          step_budgets={"diffusion": args.diffusion_budget}, progress=not args.quiet, echo=print,
                           device=args.device)
     for name, r in report["success_rate"].items():
         low, high = r["ci95"]
@@ -476,6 +477,7 @@ def _export_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _pipeline_options(parser: argparse.ArgumentParser) -> None:
+    from rpt_torchrl.peers import STEP_BUDGETS
     from rpt_torchrl.pipeline import ARMS, PRESETS, run_pipeline
 
     d = _keyword_defaults(run_pipeline)
@@ -494,6 +496,9 @@ def _pipeline_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arms", nargs="+", default=list(d["arms"]), choices=list(ARMS),
                         help="policies fine-tuned and evaluated on the same demonstrations and layouts: rpt, "
                              "scratch (same network, no pre-training), act and diffusion (TorchRL's)")
+    parser.add_argument("--diffusion-budget", type=int, default=STEP_BUDGETS["diffusion"], metavar="K",
+                        help="the diffusion arm trains K times the other arms' fine-tuning steps (its budget "
+                             "search's choice; 1: equal steps)")
     _device_option(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=_cmd_pipeline)

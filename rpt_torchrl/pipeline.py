@@ -16,7 +16,7 @@ import json
 import logging
 import pathlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
@@ -176,8 +176,9 @@ def _flat(prefix: str, fields: dict[str, Any]) -> dict[str, Any]:
 
 def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task: str = "pick",
                  encoder: str | None = None, seed: int = 0, arms: Sequence[str] = DEFAULT_ARMS,
-                 parallel_arms: int | None = None, progress: bool = True,
-                 echo: Callable[[str], None] = log.info, device: str | torch.device = "auto") -> dict[str, Any]:
+                 parallel_arms: int | None = None, step_budgets: Mapping[str, int] | None = None,
+                 progress: bool = True, echo: Callable[[str], None] = log.info,
+                 device: str | torch.device = "auto") -> dict[str, Any]:
     """Runs (or resumes) the pipeline into ``out``; returns the report (also ``out/report.json``).
 
     Each stage is done iff its output directory holds a stage record with the same settings
@@ -195,6 +196,9 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
             :data:`DEFAULT_ARMS` (RPT and scratch).
         parallel_arms: arms fine-tuned and evaluated side by side (:attr:`Preset.parallel_arms`).
             Defaults to ``None`` (the preset's).
+        step_budgets: per peer, how many times the RPT arms' fine-tuning steps it trains, over
+            :data:`~rpt_torchrl.peers.STEP_BUDGETS` (its budget search's choice: the diffusion
+            policy 16×), e.g. ``{"diffusion": 1}`` for equal steps. Defaults to ``None`` (those).
         progress: show progress bars. Defaults to ``True``.
         echo: called with one line per stage. Defaults to logging at INFO level.
         device: ``auto``, ``cpu``, ``cuda`` or ``cuda:K`` (:func:`~rpt_torchrl.device.resolve_device`),
@@ -207,9 +211,11 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
 
     Raises:
         SettingsMismatchError: ``out`` holds a stage made with other settings.
-        ValueError: an unknown ``preset`` or a device this machine does not have.
+        ValueError: an unknown ``preset``, a budget that is no positive integer of a peer, or a
+            device this machine does not have.
     """
     from rpt_torchrl.data import CollectConfig, collect
+    from rpt_torchrl.peers import STEP_BUDGETS
     from rpt_torchrl.device import resolve_device, use_bf16
     from rpt_torchrl.models import RPTConfig
     from rpt_torchrl.train import TrainConfig, pretrain
@@ -222,6 +228,11 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
     unknown = [a for a in arms if a not in ARMS]
     if unknown or not arms:
         raise ValueError(f"--arms {' '.join(arms)}: choose one or more of {' '.join(ARMS)}.")
+    budgets = {**STEP_BUDGETS, **(step_budgets or {})}
+    wrong = {k: v for k, v in budgets.items() if k not in STEP_BUDGETS or not isinstance(v, int) or v < 1}
+    if wrong:
+        raise ValueError(f"step_budgets={wrong}: give each peer ({' '.join(STEP_BUDGETS)}) a whole number of times "
+                         f"the RPT arms' steps, at least 1 (--diffusion-budget K).")
     p = PRESETS[preset]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -276,8 +287,9 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
                            progress=progress, device=device))
     ft_train = dataclasses.replace(train, epochs=p.finetune_epochs, warmup_epochs=p.finetune_epochs / 6)
     finetuned = arms
-    jobs = {name: dict(out=out, name=name, preset=p, task=task, seed=seed, model=model, train=ft_train,
-                       device=str(device)) for name in finetuned}
+    budget = {name: budgets.get(name, 1) for name in finetuned}  # rpt and scratch: the preset's steps
+    jobs = {name: dict(out=out, name=name, preset=p, task=task, seed=seed, model=model, budget=budget[name],
+                       train=ft_train, device=str(device)) for name in finetuned}
     side_by_side = min(p.parallel_arms if parallel_arms is None else parallel_arms, len(finetuned))
     arms_start = time.perf_counter()
     if side_by_side > 1:
@@ -317,12 +329,15 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
         "eval_seeds": results[finetuned[0]]["seeds"], "train_seed": seed, "arms": list(finetuned),
         "pretrain": _summary(out / "pretrain"), "finetune": {n: _summary(out / f"finetune_{n}") for n in finetuned},
         "input_importance": importance, "timings": timings, "total_seconds": round(sum(t["seconds"] for t in timings.values()), 1),
+        "step_budgets": {n: k for n, k in budget.items() if k > 1},
         "arms_wall_seconds": arms_wall, "parallel_arms": side_by_side,
         "wall_seconds": round(sum(t["seconds"] for n, t in timings.items() if n not in arm_stages) + arms_wall, 1),
         "preset_settings": dataclasses.asdict(p), "machine": machine_description(), "device": str(device),
         "command": f"rpt-torchrl pipeline --preset {preset} --task {task} --out {out}"
                    + (f" --encoder {encoder}" if encoder else "") + (f" --seed {seed}" if seed else "")
-                   + (f" --arms {' '.join(finetuned)}" if finetuned != DEFAULT_ARMS else ""),
+                   + (f" --arms {' '.join(finetuned)}" if finetuned != DEFAULT_ARMS else "")
+                   + (f" --diffusion-budget {budget['diffusion']}"
+                      if budget.get("diffusion", STEP_BUDGETS["diffusion"]) != STEP_BUDGETS["diffusion"] else ""),
     }
     write_report(report, out)
     return report
@@ -365,7 +380,7 @@ def exit_with_parent(parent: int, *, poll_s: float = 1.0) -> None:
 
 
 def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: int, model, train,
-            progress: bool = True, threads: int | None = None, workers: int | None = None,
+            budget: int = 1, progress: bool = True, threads: int | None = None, workers: int | None = None,
             device: str = "auto") -> dict[str, dict[str, Any]]:
     """One arm's two stages: fine-tune ``name`` on ``out/encoded/<task>``, then evaluate it.
 
@@ -379,6 +394,8 @@ def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: in
         seed: training seed.
         model: the :class:`~rpt_torchrl.models.RPTConfig` of the scratch arm (and the chunk size).
         train: the fine-tuning :class:`~rpt_torchrl.train.TrainConfig`.
+        budget: this arm trains ``budget`` times ``train``'s epochs (and warm-up), a peer's step
+            budget (:data:`~rpt_torchrl.peers.STEP_BUDGETS`). Defaults to ``1``.
         progress: progress bars. Defaults to ``True``.
         threads: torch threads in this process. Defaults to ``None`` (torch's choice).
         workers: evaluation envs (``1``: in this process). Defaults to ``None`` (the preset's).
@@ -398,7 +415,8 @@ def run_arm(*, out: pathlib.Path, name: str, preset: Preset, task: str, seed: in
     p, workers = preset, workers or preset.workers
     method = name if name in ("act", "diffusion") else "rpt"
     init = out / "pretrain" if name == "rpt" else "scratch"
-    common = {"data": str(out / "encoded" / task), "demos": p.demos, "epochs": p.finetune_epochs,
+    train = dataclasses.replace(train, epochs=train.epochs * budget, warmup_epochs=train.warmup_epochs * budget)
+    common = {"data": str(out / "encoded" / task), "demos": p.demos, "epochs": p.finetune_epochs * budget,
               "batch_size": p.batch_size, "seed": seed}
     if method == "rpt":
         settings = {**common, "init": str(init), "mask_past": list(p.mask_past), **_flat("model", p.model)}
@@ -502,6 +520,10 @@ def _markdown(report: dict[str, Any]) -> str:
               "- execution: " + (f"temporal ensembling of every step's chunk (m = {te})"
                                  if (te := report["preset_settings"].get("temporal_ensemble")) else
                                  f"each {report['chunk_size']}-action chunk open loop (the paper's)")]
+    for name, budget in (report.get("step_budgets") or {}).items():
+        steps = (report["finetune"].get(name) or {}).get("step")
+        lines.append(f"- {name}: {budget}× the other arms' fine-tuning steps" + (f" ({steps})" if steps else "")
+                     + ", the budget its search chose (`rpt_torchrl.peers.STEP_BUDGETS`)")
     if val:
         lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
                      "predicting the mean")

@@ -224,6 +224,12 @@ def test_the_aloha_benchmark_script_runs_every_stage_and_keeps_its_points(tmp_pa
     assert pretrain["finished"]
     again = subprocess.run(command, capture_output=True, text=True, timeout=600, env=dict(os.environ))
     assert again.returncode == 0 and "rpt-torchrl" not in again.stdout  # every stage done: nothing runs again
+    # the diffusion arm trains its budget search's 16x the other arms' epochs, as a point of its own name
+    arms = command.index("--arms")
+    planned = subprocess.run([*command[:arms + 1], "diffusion", *command[arms + 3:], "--dry-run"], capture_output=True,
+                             text=True, timeout=600, env=dict(os.environ))
+    [finetune] = [line for line in planned.stdout.splitlines() if "rpt-torchrl finetune" in line]
+    assert "aloha_transfer_cube_diffusion_16x:" in finetune and "--epochs 16 " in finetune, planned.stdout
     # an ALOHA policy on a task of the other robot is refused in one line
     from rpt_torchrl.cli import main
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from rpt_torchrl.cli import main
-from rpt_torchrl.peers import PEER_CONFIGS
+from rpt_torchrl.peers import PEER_CONFIGS, STEP_BUDGETS
 
 EXPERIMENTS = pathlib.Path(__file__).parents[1] / "experiments"
 
@@ -38,6 +38,11 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
         # the peer's architecture is part of its stage: a changed default is a new stage, not a done one
         recorded = json.loads((out / f"finetune_{peer}" / "stage.json").read_text())["settings"]["peer_config"]
         assert recorded == PEER_CONFIGS[peer]().to_dict()
+    # a peer trains its budget search's multiple of the RPT arms' steps: the diffusion policy 16x ACT's
+    steps = {name: report["finetune"][name]["step"] for name in report["arms"]}
+    assert steps["diffusion"] == STEP_BUDGETS["diffusion"] * steps["act"] and STEP_BUDGETS["diffusion"] == 16
+    assert report["step_budgets"] == {"diffusion": 16} and "--diffusion-budget" not in report["command"]
+    assert "- diffusion: 16× the other arms' fine-tuning steps" in (out / "report.md").read_text()
     for r in report["success_rate"].values():
         assert r["episodes"] == 6 and r["ci95"][0] <= r["rate"] <= r["ci95"][1]
     assert report["eval_seeds"][0] >= 1_000_000 and report["demos"] == 5
@@ -66,6 +71,18 @@ def test_tiny_pipeline_runs_reports_and_resumes(tiny_run, capsys):
     assert again["total_seconds"] == pytest.approx(report["total_seconds"], rel=0.05)  # earlier times kept
     # the same --out with other settings is refused
     assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--seed", "1", "--quiet"]) == 2
+    # so is a diffusion arm at other steps than its finished stage's, before anything is trained
+    capsys.readouterr()
+    assert main(["pipeline", "--preset", "tiny", "--out", str(out), "--quiet", *ALL_ARMS, "--diffusion-budget", "1"]) == 2
+    assert "finetune diffusion" in capsys.readouterr().err
+    assert json.loads((out / "report.json").read_text())["success_rate"] == report["success_rate"]  # nothing lost
+
+
+def test_a_step_budget_must_be_a_positive_whole_number(tmp_path, capsys):
+    assert main(["pipeline", "--preset", "tiny", "--out", str(tmp_path / "p"), "--diffusion-budget", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--diffusion-budget" in err and "at least 1" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "p").exists()  # refused before anything was written
 
 
 def expected_videos(per_episode, n):
@@ -118,13 +135,17 @@ def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
                           "--diffusion-config", "sampler=ddim", "inference_steps=5", "--dry-run")["stdout"]
     finetunes = {line.split("] ")[1].split(":")[0]: line for line in planned.splitlines()
                  if "rpt-torchrl finetune" in line}
-    assert "--config sampler=ddim inference_steps=5" in finetunes["diffusion_2"]
+    assert "--config sampler=ddim inference_steps=5" in finetunes["diffusion_16x_2"]  # its default budget: 16x
+    assert "--epochs 32 " in finetunes["diffusion_16x_2"]  # 16 x the 2 epochs
     assert "--config" not in finetunes.get("act_2", "")  # act_2 is finished: not planned at all
     # --diffusion-budget: a separate arm with K times the epochs
     planned = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "diffusion",
                           "--diffusion-budget", "3", "--dry-run")["stdout"]
     [longer] = [line for line in planned.splitlines() if "rpt-torchrl finetune" in line]
     assert longer.split("] ")[1].startswith("diffusion_3x_2:") and "--epochs 6 " in longer  # 3 x the 2 epochs
+    refused = subprocess.run([sys.executable, str(EXPERIMENTS / "sample_complexity.py"), "--diffusion-budget", "0"],
+                             capture_output=True, text=True)
+    assert refused.returncode == 2 and "--diffusion-budget: must be a whole number" in refused.stderr
 
 
 @pytest.mark.slow

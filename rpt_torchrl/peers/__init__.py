@@ -30,6 +30,14 @@ from rpt_torchrl.peers.inputs import PeerChunkActor, PeerChunkLoss, PeerInputs, 
 PEER_CONFIGS: dict[str, type] = {"act": ACTConfig, "diffusion": DiffusionConfig}
 """The peer methods and their config classes."""
 
+STEP_BUDGETS: dict[str, int] = {"act": 1, "diffusion": 16}
+"""How many times the RPT arms' fine-tuning steps each peer trains where the arms are compared
+(``rpt-torchrl pipeline``; the experiment grids' ``--diffusion-budget``): the budget searches' choice,
+so that no peer is compared at a budget tuned for RPT. ACT at its defaults and RPT's steps (held-out
+BC loss 0.117 against RPT's 0.087, ``results/peer_search/pick/``); the diffusion policy 16× (16 128
+steps on 100 pick demos: held-out 0.097 sampled, as it runs, against 2.14 at 1× and 0.232 at 4×, and 20/50
+validation layouts: ``results/peer_search/pick/rescored/``, ``results/diffusion_sampler/pick_16x/``)."""
+
 PeerActor = ACTChunkActor | DiffusionChunkActor
 
 
@@ -137,6 +145,6 @@ def peer_from_record(record: Mapping[str, Any]) -> PeerActor:
 __all__ = [
     "ACTChunkActor", "ACTChunkLoss", "ACTChunkNet", "ACTConfig", "ChunkScoreNetwork", "DiffusionChunkActor",
     "DiffusionChunkLoss", "DiffusionChunkNet", "DiffusionConfig", "PEER_CONFIGS", "PeerActor", "PeerChunkActor", "PeerChunkLoss",
-    "PeerInputs",
+    "PeerInputs", "STEP_BUDGETS",
     "build_peer", "hold_last_valid", "peer_from_record", "peer_record", "unit_statistics",
 ]
