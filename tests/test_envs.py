@@ -469,6 +469,9 @@ class TestFastPathIsIdentical:
             "stack": {"image": "ffe74afaa75013cf", "state": "f38a9ee49d64b299", "outcome": "ea0e635462ac8fac"},
         },
     }
+    # AMD EPYC with AVX-512 (2026-12-24) gave the AVX2 digests to the bit; stored per extension set all the
+    # same, so that a machine whose digests were never recorded skips rather than fails.
+    REFERENCES[("4.0.1", "x86_64", *LLVMPIPE, "AVX-512")] = REFERENCES[("4.0.1", "x86_64", *LLVMPIPE, "AVX2")]
 
     @pytest.mark.parametrize("task", sorted(IDENTITY_ROLLOUTS))
     def test_rollout_matches_the_reference_of_its_stack(self, task):
