@@ -5,9 +5,9 @@
 #
 #   experiments/run_peers.sh [WORK_DIR]      # default runs; the small base run is WORK_DIR/small
 #
-# On 2 CPU cores (two jobs at a time): the small base run 20-40 min; a diffusion_16x point 30-60 min
+# On 2 CPU cores (two jobs at a time): the small base run 17-40 min; a diffusion_16x point 25-60 min
 # (16x the other arms' gradient steps, 70 DDIM-sampled episodes); an ALOHA 200-episode evaluation
-# about an hour (15-25 s per 400-step episode).
+# at least 18-26 min a job (benchmarks/aloha_step.py).
 set -euo pipefail
 WORK=${1:-runs}
 cd "$(dirname "$0")/.."
