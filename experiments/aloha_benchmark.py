@@ -126,7 +126,7 @@ def main() -> None:
         argv = grid.script_argv()
         published = "\n".join(f"- {line}" for line in PUBLISHED[task])
         compare.write_comparison(
-            task_results, title=f"ALOHA {task.removeprefix('aloha_')}: {', '.join(args.arms)} from {args.demos} "
+            task_results, title=f"ALOHA {task.removeprefix('aloha_')}: {', '.join(label.values())} from {args.demos} "
                                 f"scripted demonstrations", x_name="demos", flags=flags,
             arms=[label[arm] for arm in args.arms], xs=[args.demos], reference=label[args.arms[0]], argv=argv,
             machine=machine_description(),

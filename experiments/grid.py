@@ -559,7 +559,9 @@ def reuse_pipeline_run(run: pathlib.Path, paths: dict[str, pathlib.Path], *, ini
     if not (paths["base"] / f"eval_{init}" / "results.json").exists():
         return False
     settings = r["preset_settings"]
-    if (r["task"], settings["demos"], settings["finetune_epochs"], settings["eval_episodes"],
+    # a peer's arm trained its step budget's multiple of the preset's epochs (reports before budgets: 1x)
+    trained_epochs = settings["finetune_epochs"] * (r.get("step_budgets") or {}).get(init, 1)
+    if (r["task"], settings["demos"], trained_epochs, settings["eval_episodes"],
             settings.get("temporal_ensemble") or None, tuple(settings.get("mask_past", ()))) != \
             (task, demos, epochs, eval_episodes, temporal_ensemble or None, tuple(mask_past)):
         return False

@@ -15,7 +15,7 @@ intervals) and gives every arm's difference to RPT with a paired interval (``com
     python experiments/sample_complexity.py --base runs/small --task pick --demos 10 25 50 100
     python experiments/sample_complexity.py --base runs/small --task pick --demos 25 50 100 \\
         --arms rpt scratch act diffusion --seeds 0 1 2 --eval-episodes 70 \\
-        --diffusion-config sampler=ddim inference_steps=10
+        --diffusion-budget 16 --diffusion-config sampler=ddim inference_steps=10 schedule=squaredcos
 """
 
 from __future__ import annotations

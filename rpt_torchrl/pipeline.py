@@ -520,10 +520,14 @@ def _markdown(report: dict[str, Any]) -> str:
               "- execution: " + (f"temporal ensembling of every step's chunk (m = {te})"
                                  if (te := report["preset_settings"].get("temporal_ensemble")) else
                                  f"each {report['chunk_size']}-action chunk open loop (the paper's)")]
+    from rpt_torchrl.peers import STEP_BUDGETS
+
     for name, budget in (report.get("step_budgets") or {}).items():
         steps = (report["finetune"].get(name) or {}).get("step")
+        searched = STEP_BUDGETS.get(name, 1)
         lines.append(f"- {name}: {budget}× the other arms' fine-tuning steps" + (f" ({steps})" if steps else "")
-                     + ", the budget its search chose (`rpt_torchrl.peers.STEP_BUDGETS`)")
+                     + (", the budget its search chose (`rpt_torchrl.peers.STEP_BUDGETS`)" if budget == searched
+                        else f", set by --{name}-budget (its search chose {searched}×)"))
     if val:
         lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
                      "predicting the mean")

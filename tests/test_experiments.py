@@ -147,6 +147,15 @@ def test_a_pipeline_point_is_reused_only_with_the_same_settings(tmp_path):
                                        peer_config=("sampler=ddim",))
     assert grid.reuse_pipeline_run(tmp_path / "b", paths, **same, mask_past=("action",))
     assert (tmp_path / "b" / "finetune").resolve() == (base / "finetune_rpt").resolve()
+    # the pipeline's diffusion arm trained its step budget: 16x the preset's epochs is its point, 1x is not
+    for name in ("finetune_diffusion", "eval_diffusion"):
+        (base / name).mkdir()
+    (base / "eval_diffusion" / "results.json").write_text("{}")
+    (base / "report.json").write_text(json.dumps({"task": "pick", "preset_settings": settings,
+                                                  "step_budgets": {"diffusion": 16}}))
+    diffusion = {**same, "init": "diffusion", "mask_past": ("action",)}
+    assert not grid.reuse_pipeline_run(tmp_path / "g", paths, **diffusion)
+    assert grid.reuse_pipeline_run(tmp_path / "h", paths, **{**diffusion, "epochs": 64})
 
 
 def _finished_point(run, *, init="scratch", demos=50, epochs=32, episodes=50, mask_past=(), data=("enc/stack",)):

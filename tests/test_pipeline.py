@@ -353,6 +353,14 @@ def test_the_report_names_the_actual_chunk_size_and_the_episodes_plainly():
     assert "each 8-action chunk open loop" in text and "16-action" not in text
     assert "- pre-training data: pick 120, bin_pick 120 episodes" in text
     assert "{" not in text
+    assert "fine-tuning steps" not in text  # a report from before step budgets: no budget line
+
+
+def test_the_report_says_whose_step_budget_a_peer_trained():
+    searched = pipeline._markdown(_report(step_budgets={"diffusion": 16}))
+    assert "- diffusion: 16× the other arms' fine-tuning steps, the budget its search chose" in searched
+    chosen = pipeline._markdown(_report(step_budgets={"diffusion": 4}))
+    assert "- diffusion: 4× the other arms' fine-tuning steps, set by --diffusion-budget (its search chose 16×)" in chosen
 
 
 def test_a_zero_success_rate_is_drawn_and_labelled():
