@@ -5,7 +5,7 @@
 #
 #   experiments/run_peers.sh [WORK_DIR]      # default runs; the small base run is WORK_DIR/small
 #
-# On 2 CPU cores (two jobs at a time): the small base run 17-40 min; a diffusion_16x point 25-60 min
+# On 2 CPU cores (two jobs at a time): the small base run 17-40 min; a diffusion_16x point 13-60 min
 # (16x the other arms' gradient steps, 70 DDIM-sampled episodes); an ALOHA 200-episode evaluation
 # at least 18-26 min a job (benchmarks/aloha_step.py).
 set -euo pipefail

@@ -215,9 +215,9 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
             device this machine does not have.
     """
     from rpt_torchrl.data import CollectConfig, collect
-    from rpt_torchrl.peers import STEP_BUDGETS
     from rpt_torchrl.device import resolve_device, use_bf16
     from rpt_torchrl.models import RPTConfig
+    from rpt_torchrl.peers import STEP_BUDGETS
     from rpt_torchrl.train import TrainConfig, pretrain
     from rpt_torchrl.vision import MAEConfig, encode_dataset, pretrain_mae
 
@@ -527,7 +527,8 @@ def _markdown(report: dict[str, Any]) -> str:
         searched = STEP_BUDGETS.get(name, 1)
         lines.append(f"- {name}: {budget}× the other arms' fine-tuning steps" + (f" ({steps})" if steps else "")
                      + (", the budget its search chose (`rpt_torchrl.peers.STEP_BUDGETS`)" if budget == searched
-                        else f", set by --{name}-budget (its search chose {searched}×)"))
+                        else f", set by {'--diffusion-budget' if name == 'diffusion' else 'step_budgets'} "
+                             f"(its search chose {searched}×)"))
     if val:
         lines.append(f"- pre-training validation masked loss {val['masked_loss']:.4f} vs {val['mean_baseline']:.4f} "
                      "predicting the mean")
