@@ -282,6 +282,31 @@ def test_one_param_group_rule_for_rpt_and_mae():
     assert "encoder.pos_embed" not in decay + no_decay  # fixed sin-cos: not trained
 
 
+def test_fused_adamw_is_the_same_update_and_a_resumed_run_keeps_its_kernel():
+    from rpt_torchrl.train.optim import make_optimizer
+
+    def trained(fused, steps=5):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(6, 16), torch.nn.LayerNorm(16), torch.nn.Linear(16, 2))
+        opt = make_optimizer(net.named_parameters(), lr=1e-2, weight_decay=0.01, fused=fused)
+        for _ in range(steps):
+            opt.zero_grad()
+            net(torch.randn(32, 6)).square().mean().backward()
+            opt.step()
+        return net, opt
+
+    (fused_net, fused_opt), (loop_net, loop_opt) = trained(None), trained(False)
+    assert fused_opt.param_groups[0]["fused"] and not loop_opt.param_groups[0]["fused"]
+    gaps = [(a - b).abs().max().item() for a, b in zip(fused_net.parameters(), loop_net.parameters())]
+    assert 0 < max(gaps) < 1e-5  # other rounding, the same update
+    # A checkpoint from the per-tensor loop resumes with it, so an old run goes on to the bit.
+    resumed = make_optimizer(loop_net.named_parameters(), lr=1e-2, weight_decay=0.01)
+    resumed.load_state_dict(loop_opt.state_dict())
+    assert not resumed.param_groups[0]["fused"]
+    frozen = torch.nn.Linear(2, 2).requires_grad_(False)  # nothing to train: no device to choose a kernel for
+    assert not make_optimizer(frozen.named_parameters(), lr=1e-2, weight_decay=0.0).param_groups[0]["fused"]
+
+
 def test_train_config_records_new_fields_only_when_set():
     old_fields = {"epochs", "batch_size", "lr", "weight_decay", "warmup_epochs", "grad_clip", "val_fraction",
                   "val_every", "seed", "bf16", "logger", "log_every"}

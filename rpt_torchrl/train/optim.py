@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["NO_DECAY_NAMES", "SCHEDULES", "make_optimizer", "make_scheduler", "param_groups", "warmup_cosine"]
+__all__ = ["FUSED_DEVICES", "NO_DECAY_NAMES", "SCHEDULES", "make_optimizer", "make_scheduler", "param_groups", "warmup_cosine"]
 
 NO_DECAY_NAMES = ("pos_embed", "mask_token", "cls_token")
 """Parameters whose name contains one of these never decay (learned embeddings and tokens)."""
@@ -55,21 +55,38 @@ def param_groups(named: Iterable[tuple[str, nn.Parameter]], weight_decay: float)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
+FUSED_DEVICES = ("cpu", "cuda")
+"""Devices whose parameters AdamW updates with its fused kernel (one call for all tensors)."""
+
+
 def make_optimizer(named: Iterable[tuple[str, nn.Parameter]], *, lr: float, weight_decay: float,
-                   betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.AdamW:
+                   betas: tuple[float, float] = (0.9, 0.999), fused: bool | None = None) -> torch.optim.AdamW:
     """AdamW over :func:`param_groups` (with ``weight_decay=0`` it is exactly Adam).
+
+    The fused kernel is the same update as the per-tensor loop, rounded differently (about 1e-8
+    of a weight after a step), and 3-4x faster on a CPU: the diffusion policy's fine-tuning step
+    (4.2M weights in 28 tensors, a light score network) 1.2x faster, RPT's and ACT's 2%, whose steps
+    are the transformer (``benchmarks/optimizer.py``). An optimizer keeps its kernel in its state
+    dict, so a run resumed from a checkpoint goes on with the kernel it started with.
 
     Keyword Args:
         lr: the peak learning rate.
         weight_decay: decay of the weight matrices.
         betas: Adam's moment coefficients. Defaults to ``(0.9, 0.999)``.
+        fused: ``True``: the fused kernel; ``False``: the per-tensor loop (every run before
+            2026-12-24 used it, to the bit). Defaults to ``None``: fused where every parameter lives on
+            a device of :data:`FUSED_DEVICES`.
 
     Examples:
         >>> opt = make_optimizer(nn.Linear(3, 2).named_parameters(), lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95))
-        >>> opt.param_groups[0]["betas"], opt.param_groups[1]["weight_decay"]
-        ((0.9, 0.95), 0.0)
+        >>> opt.param_groups[0]["betas"], opt.param_groups[1]["weight_decay"], opt.param_groups[0]["fused"]
+        ((0.9, 0.95), 0.0, True)
     """
-    return torch.optim.AdamW(param_groups(named, weight_decay), lr=lr, betas=tuple(betas))
+    groups = param_groups(named, weight_decay)
+    if fused is None:
+        devices = {p.device.type for group in groups for p in group["params"]}
+        fused = bool(devices) and devices <= set(FUSED_DEVICES)
+    return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas), fused=fused or None)
 
 
 def make_scheduler(optimizer: torch.optim.Optimizer, *, schedule: str = "warmup_cosine", warmup_steps: int = 0,

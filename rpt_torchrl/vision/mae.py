@@ -249,6 +249,11 @@ class MAEConfig:
             return base
         return ViTEncoder.from_arch(dataclasses.replace(base.arch, depth=self.depth), pool=self.pool)
 
+    def build_model(self) -> MAE:
+        """A freshly initialised MAE of this config: :meth:`build_encoder` and its decoder."""
+        return MAE(self.build_encoder(), decoder_dim=self.decoder_dim, decoder_depth=self.decoder_depth,
+                   decoder_heads=self.decoder_heads, mask_ratio=self.mask_ratio, norm_pix_loss=self.norm_pix_loss)
+
 
 class FrameSampler:
     """Uniform random camera frames from one or more datasets (all steps, all cameras).
@@ -448,10 +453,8 @@ def pretrain_mae(
     out = pathlib.Path(out)
     generator = torch.Generator().manual_seed(config.seed)
     frames = FrameSampler(paths, generator=generator)
-    encoder = config.build_encoder()
-    model = MAE(encoder, decoder_dim=config.decoder_dim, decoder_depth=config.decoder_depth,
-                decoder_heads=config.decoder_heads, mask_ratio=config.mask_ratio,
-                norm_pix_loss=config.norm_pix_loss).to(device)
+    model = config.build_model().to(device)
+    encoder = model.encoder
     logger.info("MAE: %s on %d frames from %s, %d steps of %d", encoder.extra_repr(), len(frames),
                 [str(p) for p in paths], config.steps, config.batch_size)
 
