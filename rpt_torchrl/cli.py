@@ -483,8 +483,9 @@ def _pipeline_options(parser: argparse.ArgumentParser) -> None:
     d = _keyword_defaults(run_pipeline)
     parser.add_argument("--out", default="runs/pipeline", help="run directory (rerun the same command to resume)")
     parser.add_argument("--preset", default=d["preset"], choices=list(PRESETS),
-                        help="tiny: wiring check in minutes; quick: the smallest run that learns pick; small: "
-                             "twice the data, the experiments' base; full: GPU")
+                        help="tiny: wiring check in minutes; quick: 50 demos, faster, learns pick less reliably; "
+                             "small (default): 100 demos, learned pick in every measured run, the experiments' "
+                             "base; full: GPU")
     parser.add_argument("--task", default=d["task"], choices=_task_names(), help="fine-tuning and evaluation task")
     parser.add_argument("--encoder", default=d["encoder"],
                         help="mvp:PATH to use an MVP checkpoint (default: train an in-domain MAE encoder)")

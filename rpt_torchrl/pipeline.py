@@ -34,9 +34,10 @@ class Preset:
     """The sizes of one pipeline run.
 
     Attributes:
-        name: ``tiny`` (a wiring check in minutes, too small to learn), ``quick`` (the default:
-            the smallest run that learns pick, 50 demos), ``small`` (100 demos, twice the data;
-            the experiments' base), ``full`` (the GPU / long-run configuration).
+        name: ``tiny`` (a wiring check in minutes, too small to learn), ``quick`` (50 demos:
+            13-29 minutes on 2 cores, 25-50% on pick, not reliably 40%), ``small`` (the default and
+            the experiments' base: 100 demos, twice the data; 42-68% on pick over five runs),
+            ``full`` (the GPU / long-run configuration).
         episodes: episodes collected per pre-training task (the target task's dataset also
             provides the demonstrations).
         demos: fine-tuning demonstrations of the target task (the first ``demos`` episodes).
@@ -90,8 +91,10 @@ PRESETS = {
                    model=dict(context_length=16), pretrain_epochs=300, finetune_epochs=300, batch_size=1024,
                    eval_episodes=200, workers=8),
 }
-DEFAULT_PRESET = "quick"
-"""What ``rpt-torchrl pipeline`` runs without ``--preset``: the smallest size that learns pick."""
+DEFAULT_PRESET = "small"
+"""What ``rpt-torchrl pipeline`` runs without ``--preset``: the smallest size whose every measured run
+learned pick (both arms at 40% or better in five runs; ``quick`` fell below in three of four,
+``results/README.md``)."""
 PRETRAIN_TASKS = ("pick", "bin_pick")
 ARMS = ("rpt", "scratch", "act", "diffusion")
 """What the pipeline can fine-tune and evaluate on the same demonstrations and layouts: RPT
@@ -187,7 +190,7 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
 
     Keyword Args:
         preset: ``tiny``, ``quick``, ``small`` or ``full`` (:data:`PRESETS`). Defaults to
-            ``"quick"`` (:data:`DEFAULT_PRESET`).
+            ``"small"`` (:data:`DEFAULT_PRESET`).
         task: the fine-tuning and evaluation task. Defaults to ``"pick"``.
         encoder: ``mvp:PATH`` to use an MVP checkpoint instead of training an MAE encoder.
             Defaults to ``None`` (in-domain MAE).
