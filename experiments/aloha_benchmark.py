@@ -130,7 +130,7 @@ def main() -> None:
                                 f"scripted demonstrations", x_name="demos", flags=flags,
             arms=[label[arm] for arm in args.arms], xs=[args.demos], reference=label[args.arms[0]], argv=argv,
             machine=machine_description(),
-            commands=[step.command for job in [*prep, *jobs] for step in job.steps],
+            commands=[step.recorded_command for job in [*prep, *jobs] for step in job.steps],
             notes=f"Published on the same simulation:\n\n{published}\n\nOurs: cameras {', '.join(args.cameras)} at "
                   f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of 16 actions "
                   f"with temporal ensembling (0.01), 400-step episodes, training seeds "

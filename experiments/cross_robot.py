@@ -123,7 +123,7 @@ def main() -> None:
     table = compare.write_comparison(
         results, title="ALOHA transfer cube from pre-training across robots", x_name="demos", flags=flags,
         arms=args.inits, xs=args.demos, reference=args.inits[0], argv=argv, machine=machine_description(),
-        commands=[step.command for job in [*prep, *jobs] for step in job.steps],
+        commands=[step.recorded_command for job in [*prep, *jobs] for step in job.steps],
         notes=f"Pre-training data: aloha = ALOHA insertion ({args.aloha_episodes} episodes); franka = "
               f"{', '.join(args.franka_tasks)} ({args.franka_episodes} each); both = all of them. One MAE encoder over every "
               f"dataset's frames; fine-tuning epochs scaled to equal gradient steps ({args.epochs} at "

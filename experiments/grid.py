@@ -61,6 +61,12 @@ class Step:
     def command(self) -> str:
         return shlex.join(self.argv)
 
+    @property
+    def recorded_command(self) -> str:
+        """The command as a table records it: the one that makes the output from nothing (no
+        ``--resume``, which a step gains when an interrupted run of it is on disk)."""
+        return shlex.join([a for a in self.argv if a != "--resume"])
+
 
 @dataclasses.dataclass
 class Job:
@@ -412,7 +418,7 @@ def write_results(results: pathlib.Path, *, title: str, points: Sequence[tuple[J
                                            "refuses any overlap with the demonstrations' seeds).") if n)
     write_table_files(results, lines, {"title": title, "command": shlex.join(argv), "machine": machine_description(),
                                        "rows": rows, "not_measured": missing},
-                      notes=notes, missing=missing, commands=[step.command for job in jobs for step in job.steps])
+                      notes=notes, missing=missing, commands=[step.recorded_command for job in jobs for step in job.steps])
     return rows
 
 

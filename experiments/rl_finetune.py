@@ -246,7 +246,7 @@ def write_table(results: pathlib.Path, work: pathlib.Path, args, jobs) -> None:
                            notes=f"Evaluation seeds {grid.EVAL_SEED}..{grid.EVAL_SEED + args.eval_episodes - 1} for "
                                  f"both stages (unseen; {method} practised on layouts from seed 2 000 000, which "
                                  "evaluate refuses). Training seed 0.",
-                           commands=[step.command for job in jobs for step in job.steps])
+                           commands=[step.recorded_command for job in jobs for step in job.steps])
 
 
 def ppo_cost(arm: str, run: pathlib.Path) -> dict | None:

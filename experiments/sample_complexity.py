@@ -92,7 +92,7 @@ def main() -> None:
     table = compare.write_comparison(
         results, title=f"Sample complexity on {args.task}: {', '.join(arms)}", x_name="demos", flags=flags,
         arms=arms, xs=args.demos, reference=arms[0], argv=argv, machine=machine_description(),
-        commands=[step.command for job in [prep, *jobs] for step in job.steps],
+        commands=[step.recorded_command for job in [prep, *jobs] for step in job.steps],
         notes=f"Training seeds {', '.join(map(str, args.seeds))}; fine-tuning epochs scaled to equal gradient steps "
               f"({args.epochs} at {max(args.demos)} demos); evaluation seeds 1000000.. (unseen layouts)."
               + (f" Diffusion arm: {' '.join(args.diffusion_config)}." if args.diffusion_config else "")

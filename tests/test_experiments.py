@@ -37,6 +37,18 @@ def test_a_step_is_finished_only_when_its_output_says_so(tmp_path):
     assert grid.Step(["true"], results, min_episodes=50).finished()
 
 
+def test_a_resumed_step_is_recorded_as_the_command_that_makes_it(tmp_path):
+    run = tmp_path / "rpt_25"
+    fresh = grid.finetune_steps(data=["d"], init="scratch", run=run, task="pick", episodes=25, epochs=4,
+                                eval_episodes=0)[0]
+    (run / "finetune").mkdir(parents=True)
+    (run / "finetune" / "checkpoint.pt").write_bytes(b"")  # an interrupted run on disk
+    resumed = grid.finetune_steps(data=["d"], init="scratch", run=run, task="pick", episodes=25, epochs=4,
+                                  eval_episodes=0)[0]
+    assert resumed.command == fresh.command + " --resume"  # what runs
+    assert resumed.recorded_command == fresh.recorded_command == fresh.command  # what a table records
+
+
 def test_jobs_run_in_order_and_failures_are_named(tmp_path):
     marker = tmp_path / "a.txt"
     ok = grid.Job("ok", [grid.Step(["bash", "-c", f"echo one > {marker}"], marker),
