@@ -86,8 +86,9 @@ def test_td3bc_trains_through_the_shared_loop_as_the_hand_written_one(monkeypatc
         buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(transitions.shape[0]), batch_size=batch_size)
         buffer.extend(transitions)
         updater = SoftUpdate(loss, tau=tau)
-        actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
-        critic_opt = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
+        # the fused kernel, as the shared loop's make_optimizer takes on a CPU
+        actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr, fused=True)
+        critic_opt = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr, fused=True)
         for step in range(steps):
             out = loss(buffer.sample())
             critic_opt.zero_grad()
