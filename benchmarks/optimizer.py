@@ -127,7 +127,7 @@ def main() -> None:
                 return max((x - y).abs().max().item() for x, y in zip(a.parameters(), b.parameters()))
 
             if largest_gap(nets["per-tensor"], arms[arm][0]) == 0:  # the same start as training_steps' seed
-                raise RuntimeError(f"{arm}: training left the weights where they started; nothing was timed.")
+                raise RuntimeError(f"{arm}: the optimizer did not update the weights; the timing is not of training.")
             gap = largest_gap(nets["per-tensor"], nets["fused"])
             row += [f"{per:.1f}", f"{fused_ms:.1f}", f"{per / fused_ms:.2f}", f"{alone['per-tensor'] / per:.0%}",
                     f"{gap:.1e}"]

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 
 from rpt_torchrl.models import MaskedSensorimotorModel, RPTConfig
 from rpt_torchrl.objectives import MaskedPredictionLoss
+from rpt_torchrl.train.optim import make_optimizer
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 1024, seconds: float = 2.0) -> float:
@@ -44,7 +45,7 @@ def bench(cfg: RPTConfig, batch: int, steps: int, n: int, bf16: bool, compile_mo
     if compile_model:
         model.net = torch.compile(model.net)
     loss = MaskedPredictionLoss(model)
-    opt = torch.optim.AdamW(loss.parameters(), lr=4e-4, weight_decay=0.01)
+    opt = make_optimizer(loss.named_parameters(), lr=4e-4, weight_decay=0.01)  # the loop's (fused on a CPU)
     td = TensorDict({
         "observation": {"latent": torch.randn(batch, steps, len(cfg.cameras), cfg.latent_dim),
                         "state": torch.randn(batch, steps, 8)},

@@ -22,6 +22,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rpt_torchrl.machine import cpu_description
+from rpt_torchrl.train.optim import make_optimizer
 
 
 def _timed_method(owner, name: str, totals: dict[str, float], label: str) -> None:
@@ -91,7 +92,8 @@ def main() -> None:
     loss = ClipPPOLoss(policy, critic, clip_epsilon=config.clip_epsilon, entropy_bonus=False,
                        critic_coeff=config.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
     advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=critic)
-    optimizer = torch.optim.Adam(list(policy.parameters()) + list(critic.parameters()), lr=config.lr)
+    # the loop's optimizer, as rl_finetune builds it (no decay)
+    optimizer = make_optimizer([*policy.named_parameters(), *critic.named_parameters()], lr=config.lr, weight_decay=0.0)
     start = time.perf_counter()
     with torch.no_grad():
         data = advantage(data)

@@ -17,7 +17,7 @@ difference to RPT on the shared layouts, and sets the published figures beside o
 (``PUBLISHED``). Every stage is resumable and every finished point is kept in
 ``results/aloha_benchmark/<task>/points/``, so the benchmark can be spread over several sessions.
 
-    python experiments/aloha_benchmark.py --work runs/experiments/aloha --demos 50 --eval-episodes 200
+    python experiments/aloha_benchmark.py --work runs/experiments/aloha --demos 50 --seeds 0 1 2 --eval-episodes 70
 """
 
 from __future__ import annotations

@@ -112,7 +112,7 @@ def main() -> None:
                      "lr": setting.lr or 4e-4, "ema": setting.ema, "budget": setting.budget, "run": str(run),
                      "val_bc_loss": val.get("bc_loss"), "objective": val.get("objective"),
                      "steps": summary["step"], "seconds": summary["elapsed_s"],
-                     "command": job.steps[0].command})
+                     "command": job.steps[0].recorded_command})
     chosen = {}
     for method in args.methods:
         scored = [r for r in rows if r["method"] == method and r["val_bc_loss"] is not None]

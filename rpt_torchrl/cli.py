@@ -258,7 +258,7 @@ def _train_config(args: argparse.Namespace, device: Any):
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         warmup_epochs=args.epochs / 6 if args.warmup_epochs is None else args.warmup_epochs,
         val_fraction=args.val_fraction, seed=args.seed, bf16=use_bf16(device, args.bf16),
-        logger=args.logger, ema=args.ema,
+        logger=args.logger, ema=args.ema, fused=args.fused_optimizer,
     )
 
 
@@ -585,6 +585,9 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ema", type=float, default=d.ema, metavar="DECAY",
                         help="keep a moving average of the weights with this decay at most (e.g. 0.9999, Diffusion "
                              "Policy's); validation and the saved policy use it (default: none)")
+    parser.add_argument("--fused-optimizer", action=argparse.BooleanOptionalAction, default=d.fused,
+                        help="AdamW's fused kernel (default: where the device has it); --no-fused-optimizer is "
+                             "torch's default, which trained every run before 2026-12-24 (reproduce one to the bit)")
     _bf16_option(parser)
     parser.add_argument("--logger", default=d.logger, choices=list(LOGGERS), help="where the losses are logged")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out exactly")

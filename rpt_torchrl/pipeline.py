@@ -93,7 +93,7 @@ PRESETS = {
 }
 DEFAULT_PRESET = "small"
 """What ``rpt-torchrl pipeline`` runs without ``--preset``: the smallest size whose every measured run
-learned pick (both arms at 40% or better in five runs; ``quick`` fell below in three of four,
+learned pick (both arms at 40% or better in five runs; ``quick``'s scratch arm in none of four,
 ``results/README.md``)."""
 PRETRAIN_TASKS = ("pick", "bin_pick")
 ARMS = ("rpt", "scratch", "act", "diffusion")

@@ -55,6 +55,21 @@ class TestPretrain:
         for key in a["model"]:
             assert torch.equal(a["model"][key], b["model"][key]), key
 
+    def test_a_per_tensor_run_resumes_per_tensor_and_its_summary_says_so(self, synthetic_encoded, tmp_path):
+        # the --no-fused-optimizer path: runs recorded before the fused kernel reproduce to the bit
+        loop = tiny_train(epochs=2, fused=False)
+        assert loop.to_dict()["fused"] is False and "fused" not in tiny_train().to_dict()
+        whole = pretrain(synthetic_encoded, tmp_path / "a", model_config=TINY, train_config=loop, progress=False)
+        pretrain(synthetic_encoded, tmp_path / "b", model_config=TINY, train_config=loop, progress=False, stop_after=5)
+        resumed = pretrain(synthetic_encoded, tmp_path / "b", model_config=TINY, train_config=loop, progress=False,
+                           resume=True)
+        assert whole["optimizer"] == resumed["optimizer"] == "AdamW"
+        a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
+        assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+        fused = pretrain(synthetic_encoded, tmp_path / "c", model_config=TINY, train_config=tiny_train(epochs=1),
+                         progress=False)
+        assert fused["optimizer"] == "AdamW, fused"
+
     def test_an_existing_run_needs_resume_and_the_same_settings(self, synthetic_encoded, tmp_path):
         pretrain(synthetic_encoded, tmp_path / "run", model_config=TINY, train_config=tiny_train(epochs=1),
                  progress=False, stop_after=2)

@@ -47,7 +47,7 @@ LOGGERS = ("csv", "tensorboard", "wandb", "none")
 EMA_POWER = 0.75
 """The EMA's warm-up, Diffusion Policy's: the decay at optimizer step ``k`` is ``1 - (1 + k)^-0.75``, capped."""
 
-_LATER_FIELDS = {"betas": (0.9, 0.999), "schedule": "warmup_cosine", "ema": None}
+_LATER_FIELDS = {"betas": (0.9, 0.999), "schedule": "warmup_cosine", "ema": None, "fused": None}
 """TrainConfig fields added after runs were recorded, with the value those runs had."""
 
 
@@ -75,6 +75,10 @@ class TrainConfig:
             (warmed up as :func:`ema_decay` says), as Diffusion Policy does; validation, the
             checkpoint's ``model`` (the weights every loader reads) and the model once the run
             finishes are the average; the raw weights are kept for resume. Defaults to ``None``: no average.
+        fused: AdamW's kernel (:func:`~rpt_torchrl.train.optim.make_optimizer`): ``True`` fused,
+            ``False`` torch's default (on a CPU the per-tensor loop every run before 2026-12-24 trained
+            with, to reproduce one to the bit). A resumed run keeps its checkpoint's kernel. Defaults to
+            ``None``: fused where the device has the kernel (CPU, CUDA).
 
     Examples:
         >>> TrainConfig(epochs=3, warmup_epochs=1).to_dict()["epochs"]
@@ -100,6 +104,7 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     schedule: str = "warmup_cosine"
     ema: float | None = None
+    fused: bool | None = None
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "val_every", "log_every"):
@@ -255,7 +260,7 @@ class Trainer:
         self.total_steps = config.epochs * steps_per_epoch
         warmup_steps = round(config.warmup_epochs * steps_per_epoch)
         self.optimizers = [make_optimizer(u.named_parameters, lr=config.lr, weight_decay=config.weight_decay,
-                                          betas=config.betas) for u in self.updates]
+                                          betas=config.betas, fused=config.fused) for u in self.updates]
         self.schedulers = [make_scheduler(o, schedule=config.schedule, warmup_steps=warmup_steps,
                                           total_steps=self.total_steps) for o in self.optimizers]
         self.history: dict[str, list] = {"train": [], "val": []}
@@ -515,6 +520,8 @@ class Trainer:
             "final_train_loss": history["train"][-1][1] if history["train"] else None,
             "validation": history["val"][-1] if history["val"] else None,
             "device": str(self.dist_info.device),  # how the run went, not part of its identity
+            # the kernel that trained it (a checkpoint's, when resumed): the same update, other rounding
+            "optimizer": "AdamW, fused" if self.optimizers[0].param_groups[0]["fused"] else "AdamW",
             "machine": machine_description(),  # its CPU's extensions and the simulator's release change the run
         }
         # Written when the run finishes; a later call on a finished run leaves it (and its time) alone.

@@ -73,9 +73,10 @@ def make_optimizer(named: Iterable[tuple[str, nn.Parameter]], *, lr: float, weig
         lr: the peak learning rate.
         weight_decay: decay of the weight matrices.
         betas: Adam's moment coefficients. Defaults to ``(0.9, 0.999)``.
-        fused: ``True``: the fused kernel; ``False``: the per-tensor loop (every run before
-            2026-12-24 used it, to the bit). Defaults to ``None``: fused where every parameter lives on
-            a device of :data:`FUSED_DEVICES`.
+        fused: ``True``: the fused kernel; ``False``: torch's default, what every run before
+            2026-12-24 used (the per-tensor loop on a CPU, ``foreach`` on CUDA). Defaults to ``None``:
+            fused where every parameter lives on a device of :data:`FUSED_DEVICES`. A state dict loaded
+            afterwards brings its own kernel, whatever this says.
 
     Examples:
         >>> opt = make_optimizer(nn.Linear(3, 2).named_parameters(), lr=1e-3, weight_decay=0.01, betas=(0.9, 0.95))
