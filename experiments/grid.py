@@ -212,7 +212,9 @@ def scaled_epochs(epochs: int, demos: int, reference: int) -> int:
 
 
 # What every `rpt-torchrl` process imports first (~6-10 s of CPU on 2 cores, a third of it torch._dynamo,
-# which tensordict loads): a forkserver imports it once and each step forks from it instead.
+# which tensordict loads): a forkserver imports it once and each step forks from it instead. So every
+# step of a grid runs the package as it was when the grid started: a change merged while it runs reaches
+# only a restarted grid, and one grid's points share one version of the code.
 CLI_PRELOAD = ("torch", "tensordict", "torchrl", "rpt_torchrl.cli", "rpt_torchrl.train")
 STEP_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # one thread per step: jobs run side by side
 _cli_server: multiprocessing.context.ForkServerContext | None = None
