@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Issues 18 and 19: the peer-method grids and the ALOHA studies, in the order the issues need them.
 # Every step resumes, and every finished point is restored from results/*/points/, so after a lost
-# machine the same command goes on where the committed points stop (commit them as they land).
+# machine the same command goes on where the committed points stop (commit them as they land:
+# experiments/commit_points.sh beside it).
 #
 #   experiments/run_peers.sh [WORK_DIR]      # default runs; the small base run is WORK_DIR/small
 #

@@ -462,3 +462,30 @@ def test_rescoring_gives_a_diffusion_run_its_sampled_and_its_zero_start_held_out
                                       str(tmp_path / "r"), "--run", str(run)])
     with pytest.raises(SystemExit, match="NAME=RUN"):
         rescore_held_out.main()
+
+
+def test_commit_points_commits_each_new_point_once(tmp_path):
+    import os
+    import shutil
+    import subprocess
+
+    repo = tmp_path / "repo"
+    (repo / "experiments").mkdir(parents=True)
+    shutil.copy(pathlib.Path(__file__).parents[1] / "experiments" / "commit_points.sh", repo / "experiments")
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t"}
+    git = lambda *a: subprocess.run(["git", *a], cwd=repo, env=env, capture_output=True, text=True, check=True).stdout
+    git("init", "-q")
+    git("add", "experiments")
+    git("commit", "-qm", "start")
+    point = repo / "results" / "sample_complexity" / "stack" / "points" / "rpt_25_seed1"
+    point.mkdir(parents=True)
+    (point / "results.json").write_text(json.dumps({"successes": 3, "episodes": 70, "encoder": {"sha256": "ab" * 32}}))
+    (repo / "results" / "sample_complexity" / "stack" / "points" / "half_done").mkdir()  # no results.json yet
+    sweep = lambda: subprocess.run(["bash", "experiments/commit_points.sh", "0"], cwd=repo, env=env, timeout=60,
+                                   capture_output=True, text=True, check=True)
+    sweep()
+    sweep()  # nothing new: no second commit
+    log = git("log", "--format=%s").splitlines()
+    assert log == ["sample_complexity/stack: rpt_25_seed1 (3/70; build abababab)", "start"]
+    assert not git("status", "--porcelain", "--", str(point))
