@@ -53,8 +53,9 @@ PUBLISHED: dict[str, list[str]] = {
 """What others report on the same simulation, with its source (``results/README.md`` states what differs)."""
 
 
-def prep_jobs(args: argparse.Namespace, work: pathlib.Path) -> list[grid.Job]:
-    """Collect and encode each task, the shared MAE encoder, each task's in-task pre-training."""
+def prep_stages(args: argparse.Namespace, work: pathlib.Path) -> list[list[grid.Job]]:
+    """Each task collected (one at a time: collection runs two env workers), the shared MAE encoder over
+    both, then each task encoded and pre-trained in-task, the tasks side by side."""
     encoder = work / "vision" / "encoder.pt"
     collect = []
     for task in args.tasks:
@@ -76,7 +77,7 @@ def prep_jobs(args: argparse.Namespace, work: pathlib.Path) -> list[grid.Job]:
                                       config=[f"context_length={args.context_length}"])
         trunks.append(grid.Job(f"trunk_{task}", [grid.Step(encode, encoded / "meta.json", min_episodes=args.demos),
                                                  pretrain]))
-    return [*collect, vision, *trunks]
+    return [[job] for job in collect] + [[vision], trunks]
 
 
 def main() -> None:
@@ -95,9 +96,8 @@ def main() -> None:
     parser.set_defaults(eval_episodes=200, epochs=16, temporal_ensemble=0.01, mask_past=[])
     args = parser.parse_args()
     work, results = pathlib.Path(args.work), pathlib.Path(args.results)
-    prep = prep_jobs(args, work)
-    for job in prep:  # each needs the ones before it (the encoder needs both tasks' data)
-        grid.run_jobs([job], parallel=1, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    prep = prep_stages(args, work)
+    grid.run_stages(prep, args, log_dir=work / "logs")
     from rpt_torchrl.machine import machine_description
 
     for task in args.tasks:
@@ -130,7 +130,7 @@ def main() -> None:
                                 f"scripted demonstrations", x_name="demos", flags=flags,
             arms=[label[arm] for arm in args.arms], xs=[args.demos], reference=label[args.arms[0]], argv=argv,
             machine=machine_description(),
-            commands=[step.recorded_command for job in [*prep, *jobs] for step in job.steps],
+            commands=[step.recorded_command for job in [*(j for stage in prep for j in stage), *jobs] for step in job.steps],
             notes=f"Published on the same simulation:\n\n{published}\n\nOurs: cameras {', '.join(args.cameras)} at "
                   f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of 16 actions "
                   f"with temporal ensembling (0.01), 400-step episodes, training seeds "

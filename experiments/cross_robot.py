@@ -48,28 +48,27 @@ def collect_step(task: str, data: pathlib.Path, *, episodes: int, image_size: in
     return grid.Step(argv, data / "meta.json", min_episodes=episodes)
 
 
-def prep_jobs(args: argparse.Namespace, work: pathlib.Path) -> list[grid.Job]:
-    """Every dataset collected, one MAE encoder over all their frames, every dataset encoded, the three pre-trainings."""
+def prep_stages(args: argparse.Namespace, work: pathlib.Path) -> list[list[grid.Job]]:
+    """Every dataset collected (one at a time: collection runs two env workers), one MAE encoder over all
+    their frames, then every dataset encoded side by side, then the three pre-trainings side by side."""
     episodes = {**{t: args.franka_episodes for t in args.franka_tasks}, "aloha_insertion": args.aloha_episodes,
                 TARGET: max(args.demos) + max(2, max(args.demos) // 10)}
     data = {t: work / "data" / t for t in episodes}
     encoder = work / "vision" / "encoder.pt"
-    jobs = [grid.Job(f"data_{t}", [collect_step(t, data[t], episodes=n, image_size=args.image_size)])
-            for t, n in episodes.items()]
+    collect = [grid.Job(f"data_{t}", [collect_step(t, data[t], episodes=n, image_size=args.image_size)])
+               for t, n in episodes.items()]
     mae = ["rpt-torchrl", "pretrain-vision", "--data", *map(str, data.values()), "--out", str(encoder),
            "--image-size", str(args.image_size), "--patch-size", "8", "--depth", "6", "--steps", str(args.mae_steps),
            "--batch-size", "64", "--pool", "keypoints", "--threads", "2", "--quiet"]
-    jobs.append(grid.Job("vision", [grid.Step(mae, encoder)]))
-    encode = [grid.Step(["rpt-torchrl", "encode", "--data", str(data[t]), "--encoder", str(encoder), "--out",
-                         str(work / "encoded" / t), "--quiet"], work / "encoded" / t / "meta.json",
-                        min_episodes=n) for t, n in episodes.items()]
-    jobs.append(grid.Job("encode", encode))
-    for init, tasks in pretraining(args.franka_tasks).items():
-        if init in args.inits:
-            jobs.append(grid.Job(f"pretrain_{init}", [grid.pretrain_step(
-                data=[work / "encoded" / t for t in tasks], run=work / f"pretrain_{init}",
-                epochs=args.pretrain_epochs, config=[f"context_length={args.context_length}"])]))
-    return jobs
+    vision = grid.Job("vision", [grid.Step(mae, encoder)])
+    encode = [grid.Job(f"encode_{t}", [grid.Step(
+        ["rpt-torchrl", "encode", "--data", str(data[t]), "--encoder", str(encoder), "--out", str(work / "encoded" / t),
+         "--quiet"], work / "encoded" / t / "meta.json", min_episodes=n)]) for t, n in episodes.items()]
+    pretrain = [grid.Job(f"pretrain_{init}", [grid.pretrain_step(
+        data=[work / "encoded" / t for t in tasks], run=work / f"pretrain_{init}", epochs=args.pretrain_epochs,
+        config=[f"context_length={args.context_length}"])])
+        for init, tasks in pretraining(args.franka_tasks).items() if init in args.inits]
+    return [[job] for job in collect] + [[vision], encode, pretrain]
 
 
 def main() -> None:
@@ -90,9 +89,8 @@ def main() -> None:
     parser.set_defaults(eval_episodes=100, epochs=16, temporal_ensemble=0.01, mask_past=[])
     args = parser.parse_args()
     work, results = pathlib.Path(args.work), pathlib.Path(args.results) / TARGET
-    prep = prep_jobs(args, work)
-    for job in prep:  # in order: the encoder needs every dataset, the pre-trainings their encodings
-        grid.run_jobs([job], parallel=1, log_dir=work / "logs", dry_run=args.dry_run, report_only=args.report_only)
+    prep = prep_stages(args, work)
+    grid.run_stages(prep, args, log_dir=work / "logs")
     points = results / "points"
     pretrained = [i for i in args.inits if i != "scratch"]
     trunk = work / f"pretrain_{pretrained[0]}" if pretrained else None
@@ -123,7 +121,7 @@ def main() -> None:
     table = compare.write_comparison(
         results, title="ALOHA transfer cube from pre-training across robots", x_name="demos", flags=flags,
         arms=args.inits, xs=args.demos, reference=args.inits[0], argv=argv, machine=machine_description(),
-        commands=[step.recorded_command for job in [*prep, *jobs] for step in job.steps],
+        commands=[step.recorded_command for job in [*(j for stage in prep for j in stage), *jobs] for step in job.steps],
         notes=f"Pre-training data: aloha = ALOHA insertion ({args.aloha_episodes} episodes); franka = "
               f"{', '.join(args.franka_tasks)} ({args.franka_episodes} each); both = all of them. One MAE encoder over every "
               f"dataset's frames; fine-tuning epochs scaled to equal gradient steps ({args.epochs} at "

@@ -331,6 +331,13 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int, log_dir: pathlib.Path, dry_r
         raise RuntimeError("some experiment jobs failed:\n" + "\n".join(failures))
 
 
+def run_stages(stages: Sequence[Sequence[Job]], args: argparse.Namespace, *, log_dir: pathlib.Path) -> None:
+    """Runs ``stages`` in order, each stage's jobs side by side (the script's ``--parallel``): a stage's
+    jobs need only the stages before it, so a core that one of them leaves idle goes to the next."""
+    for stage in stages:
+        run_jobs(stage, parallel=args.parallel, log_dir=log_dir, dry_run=args.dry_run, report_only=args.report_only)
+
+
 def run_point_jobs(jobs: Sequence[Job], runs: dict[str, pathlib.Path], points: pathlib.Path,
                    args: argparse.Namespace, *, log_dir: pathlib.Path, files: dict[str, str] | None = None) -> None:
     """:func:`run_jobs` with the script's ``--parallel``, ``--dry-run`` and ``--report-only``, saving each
