@@ -33,6 +33,7 @@ from typing import Any
 
 from rpt_torchrl.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from rpt_torchrl.evaluate import EVAL_SEED
+from rpt_torchrl.identity import check_identity
 from rpt_torchrl.pipeline import TASK_SEEDS
 
 
@@ -46,14 +47,27 @@ class Step:
     """For a dataset's ``meta.json`` or an evaluation's ``results.json``: finished once it holds this
     many episodes (a larger ``--eval-episodes`` evaluates a point again: only its new layouts run,
     ``evaluate`` keeps the finished ones)."""
+    settings: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Fields the JSON ``done`` file must hold where it records them: an output of the same path made
+    with other settings (or a point saved so and restored, :func:`restore_point`) is refused, not reused."""
 
     def finished(self) -> bool:
+        """Whether the output exists and is complete.
+
+        Raises:
+            SettingsMismatchError: the output records other :attr:`settings` than this step's.
+        """
         if not self.done.exists():
             return False
+        if self.done.name != "summary.json" and self.min_episodes is None and not self.settings:
+            return True
+        written = json.loads(self.done.read_text())
+        check_identity(written, self.settings, where=self.done, fields=[k for k in self.settings if k in written],
+                       fix=f"move {self.done.parent} away (and its saved point under results/, if it came from "
+                           "there) to make it again with this command, or run the command it was made with")
         if self.done.name == "summary.json":
-            return bool(json.loads(self.done.read_text()).get("finished"))
+            return bool(written.get("finished"))
         if self.min_episodes is not None:
-            written = json.loads(self.done.read_text())
             return written.get("num_episodes", written.get("episodes", 0)) >= self.min_episodes
         return True
 
@@ -185,9 +199,12 @@ def finetune_steps(*, data: Sequence[str | os.PathLike], init: str | os.PathLike
         evaluate += ["--temporal-ensemble", str(temporal_ensemble)]
     # a point linked to the pipeline's own evaluation is never re-evaluated into the pipeline run
     linked = (run / "eval").is_symlink()
-    steps = [Step(fine, run / "finetune" / "summary.json")]
+    steps = [Step(fine, run / "finetune" / "summary.json", settings={"epochs": epochs})]
     if eval_episodes:
-        steps.append(Step(evaluate, run / "eval" / "results.json", min_episodes=None if linked else eval_episodes))
+        made_by = {"task": task, "train_demos": episodes, "method": method,
+                   **({"temporal_ensemble": float(temporal_ensemble)} if temporal_ensemble else {})}
+        steps.append(Step(evaluate, run / "eval" / "results.json", min_episodes=None if linked else eval_episodes,
+                          settings=made_by))
     return steps
 
 

@@ -410,6 +410,37 @@ def test_a_saved_point_is_restored_and_not_run_again(tmp_path):
     assert all(step.finished() for step in steps)
 
 
+def test_a_point_made_with_other_settings_is_refused_not_reused(tmp_path):
+    """A saved point restored under a command that asks for other demos, epochs, task, arm or ensembling:
+    one line naming the field, never a silently reused result (a point's name need not hold its settings)."""
+    from rpt_torchrl.identity import SettingsMismatchError
+
+    run, store = tmp_path / "work" / "rpt", tmp_path / "results" / "points"
+    (run / "finetune").mkdir(parents=True)
+    (run / "eval").mkdir()
+    (run / "finetune" / "summary.json").write_text(json.dumps({"finished": True, "epochs": 16}))
+    (run / "eval" / "results.json").write_text(json.dumps(
+        {"episodes": 70, "task": "aloha_transfer_cube", "train_demos": 50, "method": "rpt", "temporal_ensemble": 0.01}))
+    grid.save_point(run, store)
+    fresh = tmp_path / "later" / "rpt"
+    grid.restore_point(fresh, store)
+    asked = dict(data=["d"], init="p", run=fresh, task="aloha_transfer_cube", episodes=50, epochs=16, eval_episodes=70,
+                 temporal_ensemble=0.01)
+    assert all(step.finished() for step in grid.finetune_steps(**asked))
+    for field, value, recorded in [("episodes", 25, "train_demos: recorded 50, asked 25"),
+                                   ("epochs", 32, "epochs: recorded 16, asked 32"),
+                                   ("task", "aloha_insertion", "task: recorded 'aloha_transfer_cube'"),
+                                   ("method", "act", "method: recorded 'rpt', asked 'act'"),
+                                   ("temporal_ensemble", 0.1, "temporal_ensemble: recorded 0.01, asked 0.1")]:
+        steps = grid.finetune_steps(**{**asked, field: value})
+        with pytest.raises(SettingsMismatchError, match=re.escape(recorded)) as err:
+            [step.finished() for step in steps]
+        assert "move " in str(err.value) and "\n" not in str(err.value)
+    # a record without a field (an older point) is not held to it
+    (fresh / "eval" / "results.json").write_text(json.dumps({"episodes": 70}))
+    assert grid.finetune_steps(**{**asked, "method": "act"})[1].finished()
+
+
 def test_the_comparison_script_joins_consecutive_layouts_and_keys_rows_by_them(tmp_path, monkeypatch, capsys):
     def evaluation(name, flags, seed):
         return _evaluation(tmp_path / name / "results.json", flags, seed=seed).parent
