@@ -31,6 +31,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import compare  # noqa: E402
 import grid  # noqa: E402
 
+from rpt_torchrl.models import RPTConfig  # noqa: E402
 from rpt_torchrl.pipeline import TASK_SEEDS  # noqa: E402
 
 TASKS = ("aloha_transfer_cube", "aloha_insertion")
@@ -132,9 +133,11 @@ def main() -> None:
             machine=machine_description(),
             commands=[step.recorded_command for job in [*(j for stage in prep for j in stage), *jobs] for step in job.steps],
             notes=f"Published on the same simulation:\n\n{published}\n\nOurs: cameras {', '.join(args.cameras)} at "
-                  f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of 16 actions "
-                  f"with temporal ensembling (0.01), 400-step episodes, training seeds "
-                  f"{', '.join(map(str, args.seeds))}."
+                  f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of "
+                  f"{RPTConfig().chunk_size} actions with temporal ensembling ({args.temporal_ensemble}), 400-step "
+                  f"episodes, training seeds {', '.join(map(str, args.seeds))}; only demonstrations that succeed on "
+                  f"replay are kept (ACT's script keeps every one). `act` is TorchRL's ACTModel on those latents and "
+                  f"chunks, not the published ACT (a ResNet-18 trained end to end on 480x640, chunks of 100)."
                   + (f" {label['diffusion']}: the diffusion policy at {args.diffusion_budget}x the other arms' "
                      f"{args.epochs} epochs." if label.get("diffusion", "diffusion") != "diffusion" else ""),
             encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
