@@ -348,12 +348,11 @@ def run_pipeline(out: str | pathlib.Path, *, preset: str = DEFAULT_PRESET, task:
 
 def timed_stage(name: str, directory: pathlib.Path, settings: dict[str, Any],
                 fn: Callable[[], Any]) -> tuple[dict[str, Any], Any]:
-    """:func:`run_stage`, returning ``({"seconds", "skipped"}, result)``; a stage found done
-    reports the seconds its record holds (``None`` in records older than stage times)."""
-    start = time.perf_counter()
+    """:func:`run_stage`, returning ``({"seconds", "skipped"}, result)``: the seconds its record holds,
+    so a rerun that finds the stage done reports what the first run did (``None`` in records older
+    than stage times)."""
     done, result = run_stage(name, directory, settings, fn)
-    seconds = read_stage_record(directory)["seconds"] if done else round(time.perf_counter() - start, 1)
-    return {"seconds": seconds, "skipped": done}, result
+    return {"seconds": read_stage_record(directory)["seconds"], "skipped": done}, result
 
 
 def exit_with_parent(parent: int, *, poll_s: float = 1.0) -> None:

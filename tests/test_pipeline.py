@@ -121,9 +121,16 @@ def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
     # a rerun finds every point done and trains nothing
     again = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "4")
     assert not [line for line in again["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl" in line]
+    # a point is reused only with the settings it was made with: at --demos 2 alone the 2-demo points'
+    # epochs are no longer scaled up to 4 demos' steps, so rpt_2 (4 epochs) is refused in one line
+    refused = subprocess.run([sys.executable, str(EXPERIMENTS / "sample_complexity.py"), "--base", str(tiny_run),
+                              "--work", str(tmp_path / "work"), "--results", str(tmp_path / "results"), "--demos", "2",
+                              "--epochs", "2", "--eval-episodes", "2", "--dry-run"], capture_output=True, text=True)
+    assert refused.returncode == 1 and "epochs: recorded 4, asked 2" in refused.stderr, refused.stderr[-2000:]
     # a peer arm and a second training seed: points pooled over seeds, the first seed's rpt point reused
+    # (--epochs 4 at 2 demos: the steps rpt_2 was trained for)
     more = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "rpt", "act",
-                       "--seeds", "0", "1")
+                       "--seeds", "0", "1", "--epochs", "4")
     started = [line for line in more["stdout"].splitlines() if line.startswith("[") and "rpt-torchrl finetune" in line]
     assert len(started) == 3 and not any("rpt_2/" in line for line in started)
     table = json.loads((ran["results"] / "pick" / "table.json").read_text())
@@ -132,11 +139,12 @@ def test_sample_complexity_experiment_on_the_tiny_run(tiny_run, tmp_path):
     assert json.loads((work / "act_2_seed1" / "eval" / "results.json").read_text())["method"] == "act"
     # --diffusion-config reaches the diffusion arm's fine-tuning alone
     planned = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "act", "diffusion",
-                          "--diffusion-config", "sampler=ddim", "inference_steps=5", "--dry-run")["stdout"]
+                          "--epochs", "4", "--diffusion-config", "sampler=ddim", "inference_steps=5",
+                          "--dry-run")["stdout"]
     finetunes = {line.split("] ")[1].split(":")[0]: line for line in planned.splitlines()
                  if "rpt-torchrl finetune" in line}
     assert "--config sampler=ddim inference_steps=5" in finetunes["diffusion_16x_2"]  # its default budget: 16x
-    assert "--epochs 32 " in finetunes["diffusion_16x_2"]  # 16 x the 2 epochs
+    assert "--epochs 64 " in finetunes["diffusion_16x_2"]  # 16 x the 4 epochs
     assert "--config" not in finetunes.get("act_2", "")  # act_2 is finished: not planned at all
     # --diffusion-budget: a separate arm with K times the epochs
     planned = _experiment("sample_complexity.py", tiny_run, tmp_path, "--demos", "2", "--arms", "diffusion",
