@@ -11,8 +11,10 @@ The target is ALOHA transfer cube, fine-tuned from ``--demos`` scripted demonstr
 
 Every dataset is encoded by one in-domain MAE encoder trained on the frames of all of them, so
 the robots share a latent space. Each point is evaluated on unseen seeded layouts (1 000 000 on),
-the same for every arm: ``--eval-episodes`` (100), ``--headline-episodes`` (200) at the largest demo
-count. The table gives each init's success and its difference to ``both`` on the shared layouts;
+the same for every arm: ``--eval-episodes`` (100) on each of ``--seeds`` (training seed 0) below the
+largest demo count; at the largest, the headline, ``--headline-episodes`` (70) on each of
+``--headline-seeds`` (0, 1, 2), so its 210 episodes span training's variance as well as
+evaluation's (issue 18's rule for headline points). The table gives each init's success and its difference to ``both`` on the shared layouts;
 finished points are kept in ``results/cross_robot/aloha_transfer_cube/points/``.
 
     python experiments/cross_robot.py --work runs/experiments/cross_robot --demos 10 25 50
@@ -40,6 +42,20 @@ def pretraining(franka_tasks) -> dict[str, tuple[str, ...]]:
     """The datasets each pre-trained init learns from."""
     return {"aloha": ("aloha_insertion",), "franka": tuple(franka_tasks),
             "both": (*franka_tasks, "aloha_insertion")}
+
+
+def point_plan(args: argparse.Namespace) -> list[tuple[str, int, int, int]]:
+    """Every point as ``(init, demos, training seed, evaluation episodes)``: ``args.headline_seeds`` ×
+    ``args.headline_episodes`` at the largest demo count, ``args.seeds`` × ``args.eval_episodes`` below it;
+    seed by seed, so that an interrupted run has whole seeds of the grid."""
+    headline = max(args.demos)
+    plan = []
+    for seed in sorted({*args.seeds, *args.headline_seeds}):
+        for demos in args.demos:
+            if seed in (args.headline_seeds if demos == headline else args.seeds):
+                episodes = args.headline_episodes if demos == headline else args.eval_episodes
+                plan += [(init, demos, seed, episodes) for init in args.inits]
+    return plan
 
 
 def collect_step(task: str, data: pathlib.Path, *, episodes: int, image_size: int) -> grid.Step:
@@ -76,8 +92,11 @@ def main() -> None:
     grid.common_arguments(parser, name="cross_robot")
     parser.add_argument("--demos", type=int, nargs="+", default=[10, 25, 50])
     parser.add_argument("--inits", nargs="+", default=list(INITS), choices=INITS)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds per point")
-    parser.add_argument("--headline-episodes", type=int, default=200, help="evaluation episodes at the largest count")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds below the largest count")
+    parser.add_argument("--headline-seeds", type=int, nargs="+", default=[0, 1, 2],
+                        help="training seeds at the largest count")
+    parser.add_argument("--headline-episodes", type=int, default=70,
+                        help="evaluation episodes per training seed at the largest count")
     parser.add_argument("--franka-episodes", type=int, default=60, help="episodes of each Franka task")
     parser.add_argument("--franka-tasks", nargs="+", default=list(FRANKA_TASKS), choices=FRANKA_TASKS,
                         help="the Franka tasks of the franka and both pre-trainings")
@@ -98,19 +117,17 @@ def main() -> None:
     scratch_config = (grid.trunk_overrides(trunk) if trunk is not None and (trunk / "checkpoint.pt").exists()
                       else [f"context_length={args.context_length}"])
     jobs, runs, job_runs = [], {}, {}
-    for seed in args.seeds:
-        for demos in args.demos:
-            for init in args.inits:
-                run = work / TARGET / (f"{init}_{demos}" if seed == 0 else f"{init}_{demos}_seed{seed}")
-                grid.restore_point(run, points)
-                config = scratch_config if init == "scratch" else []
-                episodes = args.headline_episodes if demos == max(args.demos) else args.eval_episodes
-                jobs.append(grid.Job(run.name, grid.finetune_steps(
-                    data=[work / "encoded" / TARGET], init="scratch" if init == "scratch" else work / f"pretrain_{init}",
-                    run=run, task=TARGET, episodes=demos, epochs=grid.scaled_epochs(args.epochs, demos, max(args.demos)),
-                    eval_episodes=episodes, seed=seed, config=config, temporal_ensemble=args.temporal_ensemble)))
-                runs.setdefault((init, demos), []).append(run)
-                job_runs[run.name] = run
+    headline = max(args.demos)
+    for init, demos, seed, episodes in point_plan(args):
+        run = work / TARGET / (f"{init}_{demos}" if seed == 0 else f"{init}_{demos}_seed{seed}")
+        grid.restore_point(run, points)
+        config = scratch_config if init == "scratch" else []
+        jobs.append(grid.Job(run.name, grid.finetune_steps(
+            data=[work / "encoded" / TARGET], init="scratch" if init == "scratch" else work / f"pretrain_{init}",
+            run=run, task=TARGET, episodes=demos, epochs=grid.scaled_epochs(args.epochs, demos, headline),
+            eval_episodes=episodes, seed=seed, config=config, temporal_ensemble=args.temporal_ensemble)))
+        runs.setdefault((init, demos), []).append(run)
+        job_runs[run.name] = run
     grid.run_point_jobs(jobs, job_runs, points, args, log_dir=work / "logs")
     if args.dry_run:
         return
@@ -125,7 +142,8 @@ def main() -> None:
         notes=f"Pre-training data: aloha = ALOHA insertion ({args.aloha_episodes} episodes); franka = "
               f"{', '.join(args.franka_tasks)} ({args.franka_episodes} each); both = all of them. One MAE encoder over every "
               f"dataset's frames; fine-tuning epochs scaled to equal gradient steps ({args.epochs} at "
-              f"{max(args.demos)} demos); training seeds {', '.join(map(str, args.seeds))}.",
+              f"{headline} demos); training seeds {', '.join(map(str, args.headline_seeds))} at {headline} demos "
+              f"({args.headline_episodes} episodes each), {', '.join(map(str, args.seeds))} below ({args.eval_episodes} each).",
         encoders=compare.point_encoders(runs), measured_on=compare.point_machines(runs))
     compare.plot_comparison(results / "success.png", table["rows"], x_name="demos", arms=args.inits,
                             xlabel="fine-tuning demonstrations", title="ALOHA transfer cube: pre-training across robots")

@@ -251,7 +251,7 @@ def test_the_cross_robot_script_fine_tunes_aloha_from_franka_pre_training(tmp_pa
     command = [sys.executable, str(ROOT / "experiments" / "cross_robot.py"), "--work", str(tmp_path / "work"),
                "--results", str(tmp_path / "results"), "--demos", "1", "--inits", "franka", "scratch",
                "--franka-episodes", "1", "--franka-tasks", "pick", "--aloha-episodes", "1", "--image-size", "16", "--mae-steps", "2", "--pretrain-epochs", "1",
-               "--epochs", "1", "--eval-episodes", "1", "--headline-episodes", "1"]
+               "--epochs", "1", "--eval-episodes", "1", "--headline-seeds", "0", "--headline-episodes", "1"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=1500, env=dict(os.environ))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     table = json.loads((tmp_path / "results" / "aloha_transfer_cube" / "table.json").read_text())

@@ -520,3 +520,19 @@ def test_commit_points_commits_each_new_point_once(tmp_path):
     log = git("log", "--format=%s").splitlines()
     assert log == ["sample_complexity/stack: rpt_25_seed1 (3/70; build abababab)", "start"]
     assert not git("status", "--porcelain", "--", str(point))
+
+
+def test_cross_robot_headline_points_span_three_training_seeds():
+    """Issue 18's rule: the largest demo count's 200+ episodes over 3 training seeds; the rest 100 on one."""
+    import argparse
+
+    import cross_robot
+
+    args = argparse.Namespace(demos=[10, 25, 50], inits=["both", "scratch"], seeds=[0], headline_seeds=[0, 1, 2],
+                              eval_episodes=100, headline_episodes=70)
+    plan = cross_robot.point_plan(args)
+    assert plan[:6] == [("both", 10, 0, 100), ("scratch", 10, 0, 100), ("both", 25, 0, 100),
+                        ("scratch", 25, 0, 100), ("both", 50, 0, 70), ("scratch", 50, 0, 70)]
+    headline = [(init, seed) for init, demos, seed, _ in plan if demos == 50]
+    assert headline == [("both", 0), ("scratch", 0), ("both", 1), ("scratch", 1), ("both", 2), ("scratch", 2)]
+    assert len(plan) == 4 + 6 and sum(e for i, d, s, e in plan if i == "both" and d == 50) == 210
