@@ -16,6 +16,8 @@ The table pools each arm's seeds (two-level bootstrap; Wilson for one seed), giv
 difference to RPT on the shared layouts, and sets the published figures beside ours
 (``PUBLISHED``). Every stage is resumable and every finished point is kept in
 ``results/aloha_benchmark/<task>/points/``, so the benchmark can be spread over several sessions.
+Both tasks' points share one queue (``--parallel`` at a time) and the tables are written once it is
+done; ``--report-only`` writes them from the points finished so far.
 
     python experiments/aloha_benchmark.py --work runs/experiments/aloha --demos 50 --seeds 0 1 2 --eval-episodes 70
 """
@@ -101,28 +103,34 @@ def main() -> None:
     grid.run_stages(prep, args, log_dir=work / "logs")
     from rpt_torchrl.machine import machine_description
 
+    # every task's points in one queue, so that no core idles while a task's last point runs alone
+    jobs, job_runs, stores, task_points = [], {}, {}, {}
     for task in args.tasks:
         task_work, task_results = work / task, results / task
         points = task_results / "points"
         scratch_config = ([] if args.dry_run and not (task_work / "pretrain" / "checkpoint.pt").exists()
                           else grid.trunk_overrides(task_work / "pretrain"))
-        jobs, runs, job_runs = [], {}, {}
+        runs, task_jobs = {}, []
         label = {arm: grid.arm_label(arm, args.diffusion_budget) for arm in args.arms}
         for seed in args.seeds:
             for arm in args.arms:
                 run = task_work / (label[arm] if seed == 0 else f"{label[arm]}_seed{seed}")
                 grid.restore_point(run, points)
-                jobs.append(grid.Job(f"{task}_{run.name}", grid.finetune_steps(
+                task_jobs.append(grid.Job(f"{task}_{run.name}", grid.finetune_steps(
                     data=[work / "encoded" / task], init=task_work / "pretrain" if arm == "rpt" else "scratch",
                     run=run, task=task, episodes=args.demos, eval_episodes=args.eval_episodes,
                     epochs=args.epochs * (args.diffusion_budget if arm == "diffusion" else 1),
                     seed=seed, method=arm if arm in ("act", "diffusion") else "rpt",
                     config=scratch_config if arm == "scratch" else (), temporal_ensemble=args.temporal_ensemble)))
                 runs.setdefault((label[arm], args.demos), []).append(run)
-                job_runs[jobs[-1].name] = run
-        grid.run_point_jobs(jobs, job_runs, points, args, log_dir=work / "logs")
+                job_runs[task_jobs[-1].name], stores[task_jobs[-1].name] = run, points
+        jobs += task_jobs
+        task_points[task] = (task_jobs, runs)
+    grid.run_point_jobs(jobs, job_runs, stores, args, log_dir=work / "logs")
+    for task, (task_jobs, runs) in task_points.items():
         if args.dry_run:
             continue
+        task_results = results / task
         flags = compare.point_flags(runs)
         argv = grid.script_argv()
         published = "\n".join(f"- {line}" for line in PUBLISHED[task])
@@ -131,7 +139,8 @@ def main() -> None:
                                 f"scripted demonstrations", x_name="demos", flags=flags,
             arms=[label[arm] for arm in args.arms], xs=[args.demos], reference=label[args.arms[0]], argv=argv,
             machine=machine_description(),
-            commands=[step.recorded_command for job in [*(j for stage in prep for j in stage), *jobs] for step in job.steps],
+            commands=[step.recorded_command for job in [*(j for stage in prep for j in stage), *task_jobs]
+                      for step in job.steps],
             notes=f"Published on the same simulation:\n\n{published}\n\nOurs: cameras {', '.join(args.cameras)} at "
                   f"{args.image_size} px, a frozen in-domain MAE encoder (keypoint latents), chunks of "
                   f"{RPTConfig().chunk_size} actions with temporal ensembling ({args.temporal_ensemble}), 400-step "

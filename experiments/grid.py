@@ -355,12 +355,16 @@ def run_stages(stages: Sequence[Sequence[Job]], args: argparse.Namespace, *, log
         run_jobs(stage, parallel=args.parallel, log_dir=log_dir, dry_run=args.dry_run, report_only=args.report_only)
 
 
-def run_point_jobs(jobs: Sequence[Job], runs: dict[str, pathlib.Path], points: pathlib.Path,
+def run_point_jobs(jobs: Sequence[Job], runs: dict[str, pathlib.Path], points: pathlib.Path | dict[str, pathlib.Path],
                    args: argparse.Namespace, *, log_dir: pathlib.Path, files: dict[str, str] | None = None) -> None:
     """:func:`run_jobs` with the script's ``--parallel``, ``--dry-run`` and ``--report-only``, saving each
-    finished job's run (``runs[job.name]``) into ``points`` at once (:func:`save_point`)."""
+    finished job's run (``runs[job.name]``) into ``points`` at once (:func:`save_point`); ``points`` is one
+    store, or each job's store by name (one queue over several tasks' points)."""
+    def store(job: Job) -> pathlib.Path:
+        return points[job.name] if isinstance(points, dict) else points
+
     run_jobs(jobs, parallel=args.parallel, log_dir=log_dir, dry_run=args.dry_run, report_only=args.report_only,
-             on_done=lambda job: save_point(runs[job.name], points, files=files or POINT_FILES))
+             on_done=lambda job: save_point(runs[job.name], store(job), files=files or POINT_FILES))
 
 
 def script_argv() -> list[str]:

@@ -536,3 +536,21 @@ def test_cross_robot_headline_points_span_three_training_seeds():
     headline = [(init, seed) for init, demos, seed, _ in plan if demos == 50]
     assert headline == [("both", 0), ("scratch", 0), ("both", 1), ("scratch", 1), ("both", 2), ("scratch", 2)]
     assert len(plan) == 4 + 6 and sum(e for i, d, s, e in plan if i == "both" and d == 50) == 210
+
+
+def test_one_queue_saves_each_job_into_its_own_store(tmp_path):
+    """Two tasks' points in one queue (aloha_benchmark): each finished run goes to its task's points."""
+    import argparse
+
+    jobs, runs, stores = [], {}, {}
+    for task in ("a", "b"):
+        run = tmp_path / "work" / task / "rpt"
+        done = run / "eval" / "results.json"
+        jobs.append(grid.Job(f"{task}_rpt", [grid.Step(
+            ["bash", "-c", f"mkdir -p {done.parent} && echo '{{\"task\": \"{task}\"}}' > {done}"], done)]))
+        runs[jobs[-1].name], stores[jobs[-1].name] = run, tmp_path / "results" / task / "points"
+    args = argparse.Namespace(parallel=2, dry_run=False, report_only=False)
+    grid.run_point_jobs(jobs, runs, stores, args, log_dir=tmp_path / "logs")
+    for task in ("a", "b"):
+        saved = tmp_path / "results" / task / "points" / "rpt" / "results.json"
+        assert json.loads(saved.read_text()) == {"task": task}
