@@ -57,17 +57,19 @@ PUBLISHED: dict[str, list[str]] = {
 
 
 def prep_stages(args: argparse.Namespace, work: pathlib.Path) -> list[list[grid.Job]]:
-    """Each task collected (one at a time: collection runs two env workers), the shared MAE encoder over
-    both, then each task encoded and pre-trained in-task, the tasks side by side."""
+    """Both tasks collected (one at a time: collection runs two env workers) and the shared MAE encoder
+    trained over both, whichever ``args.tasks`` are measured, so that a run of one task reads the same
+    encoder as a run of both (and restored points stay comparable); then each measured task encoded and
+    pre-trained in-task, the tasks side by side."""
     encoder = work / "vision" / "encoder.pt"
     collect = []
-    for task in args.tasks:
+    for task in TASKS:
         data = work / "data" / task
         argv = ["rpt-torchrl", "collect", "--task", task, "--episodes", str(args.demos), "--out", str(data),
                 "--image-size", str(args.image_size), "--cameras", ",".join(args.cameras), "--seed",
                 str(TASK_SEEDS[task]), "--workers", "2", "--quiet"]
         collect.append(grid.Job(f"data_{task}", [grid.Step(argv, data / "meta.json", min_episodes=args.demos)]))
-    mae = ["rpt-torchrl", "pretrain-vision", "--data", *[str(work / "data" / t) for t in args.tasks], "--out",
+    mae = ["rpt-torchrl", "pretrain-vision", "--data", *[str(work / "data" / t) for t in TASKS], "--out",
            str(encoder), "--image-size", str(args.image_size), "--patch-size", "8", "--depth", "6", "--steps",
            str(args.mae_steps), "--batch-size", "64", "--pool", "keypoints", "--threads", "2", "--quiet"]
     vision = grid.Job("vision", [grid.Step(mae, encoder)])

@@ -219,6 +219,9 @@ def test_the_aloha_benchmark_script_runs_every_stage_and_keeps_its_points(tmp_pa
     assert table["differences"][0]["arms"] == "rpt - act"
     text = (results / "table.md").read_text()
     assert "arXiv 2304.13705" in text and "rpt-torchrl pretrain-vision" in text
+    # one task measured, yet its encoder sees both tasks' frames: the encoder of a run of both
+    [mae] = [line for line in text.splitlines() if line.startswith("rpt-torchrl pretrain-vision")]
+    assert all(str(tmp_path / "work" / "data" / task) in mae for task in ("aloha_transfer_cube", "aloha_insertion"))
     assert {p.name for p in (results / "points").iterdir()} == {"rpt", "act"}
     pretrain = json.loads((tmp_path / "work" / "aloha_transfer_cube" / "pretrain" / "summary.json").read_text())
     assert pretrain["finished"]
