@@ -297,6 +297,7 @@ def plot_comparison(path: pathlib.Path, rows: Sequence[dict[str, Any]], *, x_nam
         ax.errorbar(xs, rates, yerr=[low, high], marker="o", capsize=3, label=arm)
     ax.set_xscale("log")
     ticks = sorted({r[x_name] for r in rows})
+    ax.minorticks_off()  # within one decade a log axis labels its minor ticks (2×10¹ …) beside the counts
     ax.set_xticks(ticks, [str(t) for t in ticks])
     save_rate_figure(fig, ax, path, xlabel=xlabel, title=title, legend=True)
 
